@@ -1,0 +1,318 @@
+"""Per-arm forward kinematics and the cooperative (absolute/relative) task space of the paper.
+
+Frames follow the paper's notation: ``p_1, R_1`` is the TCP of arm 1 (left) in the world, ``p_2, R_2``
+of arm 2 (right). All Jacobians are world-aligned at the TCP: rows ``[v; omega]``.
+
+The pure functions implement, by the paper's equation labels:
+    abs_pos, abs_rot, rel_pos, rel_rot   the absolute/relative pose (Chiacchio 1998)
+    j_abs, j_rel, bi-man_diff_kin        J_abs = [J1/2, J2/2], J_rel = [-J1, J2], J = [J_abs; J_rel]
+    abs_error, rel_error                 task errors with the skew-symmetric orientation error
+    v_absd, v_reld                       desired task velocities
+    kinematics                           the IK step qd = J^+ (v_d + K e), damped near singularities
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from app.errors import InputError
+from app.robot import ARMS, Robot
+
+Vec = np.ndarray
+Mat = np.ndarray
+
+
+class TcpState(NamedTuple):
+    """One arm's TCP: position [m] (3,), rotation (3, 3), world-aligned Jacobian (6, n_arm)."""
+
+    p: Vec
+    R: Mat
+    J: Mat
+
+
+class TaskPose(NamedTuple):
+    """The cooperative task pose.
+
+    p_abs: absolute position in the world [m] (3,); R_abs: absolute rotation (3, 3);
+    p_rel: relative position p_2 - p_1 in the world [m] (3,); R_rel: R_2 in frame 1 (3, 3);
+    R_1: rotation of arm 1's TCP, the frame of the relative orientation error.
+    """
+
+    p_abs: Vec
+    R_abs: Mat
+    p_rel: Vec
+    R_rel: Mat
+    R_1: Mat
+
+
+class TaskTarget(NamedTuple):
+    """A desired cooperative pose and its velocity, as the paper specifies them.
+
+    p_absd [m] and R_absd in the world; p_reld_abs [m]: relative position in the *absolute* frame;
+    R_reld: desired R_2^1; v_absd (6,): [pd_absd; w_absd] in the world [m/s, rad/s];
+    pd_reld_abs (3,): rate of p_reld_abs [m/s]; w_reld_1 (3,): relative angular velocity in frame 1.
+    """
+
+    p_absd: Vec
+    R_absd: Mat
+    p_reld_abs: Vec
+    R_reld: Mat
+    v_absd: Vec
+    pd_reld_abs: Vec
+    w_reld_1: Vec
+
+
+def skew(v: Vec) -> Mat:
+    """S(v): the matrix with S(v) @ u == cross(v, u)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def absolute_position(p_1: Vec, p_2: Vec) -> Vec:
+    """Eq. abs_pos: p_abs = (p_1 + p_2) / 2 [m]."""
+    return 0.5 * (p_1 + p_2)
+
+
+def absolute_rotation(R_1: Mat, R_2: Mat) -> Mat:
+    """Eq. abs_rot: R_abs = R_1 R_k(theta_12 / 2), the half-way rotation from R_1 to R_2."""
+    return R_1 @ pin.exp3(0.5 * pin.log3(R_1.T @ R_2))
+
+
+def relative_position(p_1: Vec, p_2: Vec) -> Vec:
+    """Eq. rel_pos: p_rel = p_2 - p_1, in the world [m]."""
+    return p_2 - p_1
+
+
+def relative_rotation(R_1: Mat, R_2: Mat) -> Mat:
+    """Eq. rel_rot: R_rel^1 = R_2^1 = R_1^T R_2."""
+    return R_1.T @ R_2
+
+
+def task_pose(tcp_1: TcpState, tcp_2: TcpState) -> TaskPose:
+    """The absolute and relative pose of two TCPs."""
+    return TaskPose(
+        absolute_position(tcp_1.p, tcp_2.p),
+        absolute_rotation(tcp_1.R, tcp_2.R),
+        relative_position(tcp_1.p, tcp_2.p),
+        relative_rotation(tcp_1.R, tcp_2.R),
+        tcp_1.R,
+    )
+
+
+def jacobian_abs(J_1: Mat, J_2: Mat) -> Mat:
+    """Eq. j_abs: J_abs = [J_1 / 2, J_2 / 2], (6, 2 n_arm)."""
+    return np.hstack((0.5 * J_1, 0.5 * J_2))
+
+
+def jacobian_rel(J_1: Mat, J_2: Mat) -> Mat:
+    """Eq. j_rel: J_rel = [-J_1, J_2], (6, 2 n_arm)."""
+    return np.hstack((-J_1, J_2))
+
+
+def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
+    """Eq. bi-man_diff_kin: J = [J_abs; J_rel], (12, 2 n_arm)."""
+    n = J_1.shape[1]
+    J = np.empty((12, 2 * n))
+    J[:6, :n] = 0.5 * J_1
+    J[:6, n:] = 0.5 * J_2
+    J[6:, :n] = -J_1
+    J[6:, n:] = J_2
+    return J
+
+
+def orientation_error(R: Mat, R_d: Mat) -> Vec:
+    """The skew-symmetric orientation error 1/2 (S(n) n_d + S(s) s_d + S(a) a_d) (3,).
+
+    For a small rotation it is the rotation vector that turns R into R_d, in R's parent frame.
+    """
+    return 0.5 * (np.cross(R[:, 0], R_d[:, 0]) + np.cross(R[:, 1], R_d[:, 1]) + np.cross(R[:, 2], R_d[:, 2]))
+
+
+def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
+    """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad]."""
+    e = np.empty(12)
+    e[0:3] = target.p_absd - pose.p_abs
+    e[3:6] = orientation_error(pose.R_abs, target.R_absd)
+    e[6:9] = pose.R_abs @ target.p_reld_abs - pose.p_rel
+    e[9:12] = pose.R_1 @ orientation_error(pose.R_rel, target.R_reld)
+    return e
+
+
+def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
+    """Eqs. v_absd and v_reld: v_d (12,) in the world [m/s, rad/s].
+
+    The relative linear part is R_abs pd_reld^abs + S(w_absd) R_abs p_reld^abs; the relative angular
+    part is the paper's w_reld^1 rotated into the world (J_rel's rows give w_2 - w_1 in the world).
+    """
+    v = np.empty(12)
+    v[0:6] = target.v_absd
+    p_reld_w = pose.R_abs @ target.p_reld_abs
+    v[6:9] = pose.R_abs @ target.pd_reld_abs + np.cross(target.v_absd[3:6], p_reld_w)
+    v[9:12] = pose.R_1 @ target.w_reld_1
+    return v
+
+
+def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = 0.02) -> Vec:
+    """x = J^+ b with damped least squares near singularities.
+
+    The damping lambda^2 grows smoothly from 0 as the smallest singular value of J falls below
+    ``sigma_min`` (Nakamura-Hanafusa / Chiaverini style), so away from singularities this is the exact
+    Moore-Penrose pseudo-inverse (for a square J, the inverse).
+
+    Args:
+        J: (m, n) Jacobian.
+        b: (m,) right-hand side.
+        sigma_min: singular value [J units] below which damping starts.
+
+    Returns:
+        x (n,).
+    """
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    s_last = s[-1]
+    lam2 = 0.0 if s_last >= sigma_min else (1.0 - (s_last / sigma_min) ** 2) * sigma_min**2
+    return Vt.T @ ((s / (s * s + lam2)) * (U.T @ b))
+
+
+def ik_step(J: Mat, v_d: Vec, e: Vec, K: Vec | float, sigma_min: float = 0.02) -> Vec:
+    """Eq. kinematics: qd = J^+ (v_d + K e) [rad/s] with a damped pseudo-inverse.
+
+    Args:
+        J: (12, n) task Jacobian.
+        v_d: (12,) desired task velocity.
+        e: (12,) task error.
+        K: gain [1/s], scalar or (12,) diagonal.
+        sigma_min: see damped_pinv_solve.
+    """
+    return damped_pinv_solve(J, v_d + np.asarray(K) * e, sigma_min)
+
+
+class ArmKinematics:
+    """Forward kinematics of both arms with pinocchio (the controller's model).
+
+    It owns one pinocchio Data; its methods are the only state-touching part of this module.
+    """
+
+    def __init__(self, robot: Robot) -> None:
+        self.robot = robot
+        self.model = robot.pin_model
+        self.data = self.model.createData()
+        self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
+        self._slices = tuple(robot.arm_slice(a) for a in ARMS)
+
+    def tcp_states(self, q: Vec, check: bool = True) -> tuple[TcpState, TcpState]:
+        """Both TCPs at configuration q (n_q,): (left, right), Jacobians world-aligned (6, n_arm)."""
+        if check:
+            q = self.robot.check_q(q)
+        model, data = self.model, self.data
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        out = []
+        for frame, sl in zip(self._frames, self._slices, strict=False):
+            oMf = data.oMf[frame]
+            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:, sl]
+            out.append(TcpState(oMf.translation.copy(), oMf.rotation.copy(), J))
+        return out[0], out[1]
+
+    def task(self, q: Vec, check: bool = True) -> tuple[TaskPose, Mat, tuple[TcpState, TcpState]]:
+        """The task pose, the 12 x n_q task Jacobian and both TCP states at q."""
+        tcp = self.tcp_states(q, check)
+        return task_pose(*tcp), task_jacobian(tcp[0].J, tcp[1].J), tcp
+
+
+def check_finite(name: str, value: Vec, shape: tuple[int, ...]) -> Vec:
+    """Return value as a float array of the given shape, or raise InputError."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise InputError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{name} must be finite")
+    return arr
+
+
+#: Reach of one LWR-4 from the shoulder (joint 2) to the flange [m]: 0.40 + 0.39 + 0.078.
+REACH_FROM_SHOULDER_M = 0.868
+SHOULDER_HEIGHT_M = 0.3105
+
+
+def tcp_targets(target: TaskTarget) -> tuple[Vec, Vec]:
+    """The two TCP positions [m] implied by a task target (inverse of abs_pos/rel_pos)."""
+    p_rel_w = target.R_absd @ target.p_reld_abs
+    return target.p_absd - 0.5 * p_rel_w, target.p_absd + 0.5 * p_rel_w
+
+
+def solve_ik_trajectory(
+    kin: ArmKinematics,
+    q0: Vec,
+    targets: list[TaskTarget],
+    dt_s: float,
+    K_per_s: float = 50.0,
+    tol: float = 1e-5,
+    max_error: float = 1e-3,
+    max_corrections: int = 20,
+) -> np.ndarray:
+    """Joint references for a task-space trajectory by integrating eq. kinematics.
+
+    At each sample the velocity step ``qd = J^+ (v_d + K e)`` is integrated over ``dt_s``, then a few
+    pure error corrections bring the task error below ``tol``. A target outside the workspace, a
+    correction that does not converge below ``max_error``, or a joint limit crossed raises
+    WorkspaceError instead of returning a diverged solution.
+
+    Args:
+        kin: the arms' kinematics.
+        q0: start configuration (n_q,), near the first target.
+        targets: the task targets, one per sample.
+        dt_s: sample interval [s].
+        K_per_s: task error gain K [1/s].
+        tol: residual norm of e (12,) to reach at each sample [m, rad].
+        max_error: residual above which the sample is declared unreachable.
+        max_corrections: error corrections per sample.
+
+    Returns:
+        q (N, n_q) joint references [rad].
+    """
+    from app.errors import WorkspaceError
+
+    robot = kin.robot
+    q = robot.check_q(q0, "q0").copy()
+    if not np.isfinite(dt_s) or dt_s <= 0.0:
+        raise InputError(f"dt_s must be a positive time step, got {dt_s}")
+    bases = [robot.mj_model.body(f"{a}/base").id for a in ARMS]
+    import mujoco
+
+    d0 = mujoco.MjData(robot.mj_model)
+    mujoco.mj_kinematics(robot.mj_model, d0)
+    shoulders = [d0.xpos[b] + np.array([0.0, 0.0, SHOULDER_HEIGHT_M]) for b in bases]
+    for k, target in enumerate(targets):
+        for arm, p, s in zip(ARMS, tcp_targets(target), shoulders, strict=False):
+            dist = float(np.linalg.norm(p - s))
+            if dist > REACH_FROM_SHOULDER_M:
+                raise WorkspaceError(
+                    f"sample {k} (t = {k * dt_s:.3f} s): the {arm} TCP target {np.round(p, 3)} is "
+                    f"{dist:.3f} m from the shoulder, beyond the LWR-4's reach of {REACH_FROM_SHOULDER_M} m"
+                )
+    out = np.empty((len(targets), robot.n_q))
+    for k, target in enumerate(targets):
+        if k > 0:
+            pose, J, _ = kin.task(q, check=False)
+            qd = ik_step(J, desired_task_velocity(pose, target), task_error(pose, target), K_per_s)
+            q = q + dt_s * qd
+        err = np.inf
+        for _ in range(max_corrections):
+            pose, J, _ = kin.task(q, check=False)
+            e = task_error(pose, target)
+            err = float(np.linalg.norm(e))
+            if err < tol:
+                break
+            q = q + damped_pinv_solve(J, e)
+        if not err < max_error or not np.all(np.isfinite(q)):
+            raise WorkspaceError(
+                f"sample {k} (t = {k * dt_s:.3f} s): inverse kinematics did not converge "
+                f"(task error {err:.2e}), the target is unreachable or singular"
+            )
+        if np.any(q < robot.q_min) or np.any(q > robot.q_max):
+            bad = [robot.joint_names[i] for i in np.flatnonzero((q < robot.q_min) | (q > robot.q_max))]
+            raise WorkspaceError(f"sample {k} (t = {k * dt_s:.3f} s): joint limits exceeded at {bad}")
+        out[k] = q
+    return out

@@ -1,0 +1,121 @@
+"""The cooperative task space: Jacobians against finite differences, and the IK."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from app.errors import InputError, WorkspaceError
+from app.kinematics import (
+    ArmKinematics,
+    TaskTarget,
+    absolute_rotation,
+    orientation_error,
+    solve_ik_trajectory,
+    task_error,
+)
+from app.robot import Robot
+from app.trajectory import TaskSpec, task_targets
+
+
+def rotation_rate_world(R_of: callable, q: np.ndarray, qd: np.ndarray, h: float = 1e-6) -> np.ndarray:  # type: ignore[valid-type]
+    """Angular velocity in the world of the rotation R(q) moving with qd, by central differences."""
+    R_plus, R_minus = R_of(q + h * qd), R_of(q - h * qd)
+    return pin.log3(R_plus @ R_minus.T) / (2.0 * h)
+
+
+def test_task_jacobian_matches_finite_differences_of_positions(kin: ArmKinematics, robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    h = 1e-6
+    for _ in range(5):
+        q = robot.q_home + rng.uniform(-0.3, 0.3, robot.n_q)
+        qd = rng.normal(size=robot.n_q)
+        _, J, _ = kin.task(q)
+        plus, _, _ = kin.task(q + h * qd)
+        minus, _, _ = kin.task(q - h * qd)
+        v = J @ qd
+        np.testing.assert_allclose(v[0:3], (plus.p_abs - minus.p_abs) / (2 * h), atol=1e-6)
+        np.testing.assert_allclose(v[6:9], (plus.p_rel - minus.p_rel) / (2 * h), atol=1e-6)
+
+
+def test_relative_angular_velocity_is_exact(kin: ArmKinematics, robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    # The rate of R_rel = R_1^T R_2 is R_rel S(w_b) with w_b = R_2^T (w_2 - w_1): J_rel's rows must give
+    # w_2 - w_1 = R_1 R_rel w_b, with w_b from central differences of R_rel.
+    h = 1e-6
+    for _ in range(5):
+        q = robot.q_home + rng.uniform(-0.5, 0.5, robot.n_q)
+        qd = rng.normal(size=robot.n_q)
+        pose, J, _ = kin.task(q)
+        R_plus, R_minus = kin.task(q + h * qd)[0].R_rel, kin.task(q - h * qd)[0].R_rel
+        w_b = pin.log3(R_minus.T @ R_plus) / (2 * h)
+        np.testing.assert_allclose((J @ qd)[9:12], pose.R_1 @ pose.R_rel @ w_b, atol=1e-5)
+
+
+def test_absolute_angular_velocity_is_the_mean_for_a_fixed_relative_axis() -> None:
+    # When R_2^1 turns about a fixed axis k, w_abs = (w_1 + w_2) / 2 holds exactly (eq. abs_w):
+    # here R_1 is fixed and R_2 = R_1 exp(k theta(t)), so w_abs must be w_2 / 2 = R_1 k theta_dot / 2.
+    R_1 = pin.exp3(np.array([0.2, -0.4, 0.9]))
+    k = np.array([0.6, 0.0, 0.8])
+    theta_dot, h = 1.3, 1e-6
+
+    def R_abs(t: float) -> np.ndarray:
+        return absolute_rotation(R_1, R_1 @ pin.exp3(k * (0.7 + theta_dot * t)))
+
+    w_abs = pin.log3(R_abs(h) @ R_abs(-h).T) / (2 * h)
+    np.testing.assert_allclose(w_abs, 0.5 * R_1 @ k * theta_dot, atol=1e-8)
+
+
+def test_absolute_angular_velocity_is_close_to_the_mean_near_home(kin: ArmKinematics, robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    # In general eq. abs_w is a first-order approximation in the angle of R_2^1 (small near home).
+    for _ in range(5):
+        q = robot.q_home + rng.uniform(-0.05, 0.05, robot.n_q)
+        qd = rng.normal(size=robot.n_q)
+        pose, J, _ = kin.task(q)
+        theta = np.linalg.norm(pin.log3(pose.R_rel))
+        w = rotation_rate_world(lambda qq: kin.task(qq)[0].R_abs, q, qd)
+        err = np.linalg.norm((J @ qd)[3:6] - w)
+        assert err <= 0.5 * theta * np.linalg.norm(qd) + 1e-6
+
+
+def test_orientation_error_is_the_small_rotation_vector() -> None:
+    R = pin.exp3(np.array([0.3, -0.2, 0.5]))
+    phi = np.array([1e-3, -2e-3, 0.5e-3])
+    R_d = pin.exp3(phi) @ R  # a small rotation about a world axis
+    np.testing.assert_allclose(orientation_error(R, R_d), phi, atol=1e-8)
+    np.testing.assert_allclose(absolute_rotation(R, R), R, atol=1e-12)
+
+
+def test_ik_follows_a_smooth_task_trajectory(kin: ArmKinematics, robot: Robot) -> None:
+    spec = TaskSpec(duration_s=6.0)
+    home, _, _ = kin.task(robot.q_home)
+    t = np.arange(0.0, spec.duration_s, 0.01)
+    targets = task_targets(spec, home, t)
+    q = solve_ik_trajectory(kin, robot.q_home, targets, 0.01)
+    travelled = np.linalg.norm(targets[len(t) // 3].p_absd - home.p_abs)
+    assert travelled > 0.1  # the absolute frame really moves (tens of cm)
+    for qq, target in zip(q, targets, strict=False):
+        pose, _, (tcp_1, tcp_2) = kin.task(qq)
+        e = task_error(pose, target)
+        assert np.linalg.norm(e[0:3]) < 1e-4 and np.linalg.norm(e[6:9]) < 1e-4
+        assert np.linalg.norm(tcp_2.p - tcp_1.p) == pytest.approx(np.linalg.norm(home.p_rel), abs=1e-4)
+
+
+def test_ik_refuses_an_unreachable_target(kin: ArmKinematics, robot: Robot) -> None:
+    home, _, _ = kin.task(robot.q_home)
+    far = TaskTarget(
+        home.p_abs + np.array([1.5, 0.0, 0.0]),
+        home.R_abs,
+        home.R_abs.T @ home.p_rel,
+        home.R_rel,
+        np.zeros(6),
+        np.zeros(3),
+        np.zeros(3),
+    )
+    with pytest.raises(WorkspaceError, match="reach"):
+        solve_ik_trajectory(kin, robot.q_home, [far], 0.01)
+    # reachable for the distance check but a jump too large for the corrections: no diverged output
+    jump = far._replace(p_absd=home.p_abs + np.array([0.0, 0.0, 0.45]))
+    with pytest.raises(WorkspaceError):
+        solve_ik_trajectory(kin, robot.q_home, [jump], 0.01, max_corrections=2)
+    with pytest.raises(InputError):
+        solve_ik_trajectory(kin, robot.q_home, [far], -1.0)
