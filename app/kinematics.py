@@ -122,12 +122,24 @@ def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     return J
 
 
+def cross3(a: Vec, b: Vec) -> Vec:
+    """a x b for 3-vectors (numpy's cross costs tens of microseconds per call; this is the 1 kHz path)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b for (n, 3) arrays."""
+    return a[:, (1, 2, 0)] * b[:, (2, 0, 1)] - a[:, (2, 0, 1)] * b[:, (1, 2, 0)]
+
+
 def orientation_error(R: Mat, R_d: Mat) -> Vec:
     """The skew-symmetric orientation error 1/2 (S(n) n_d + S(s) s_d + S(a) a_d) (3,).
 
     For a small rotation it is the rotation vector that turns R into R_d, in R's parent frame.
+    Computed as vee(M - M^T) / 2 with M = R_d R^T, since sum_i r_i x d_i = vee(sum_i d_i r_i^T - r_i d_i^T).
     """
-    return 0.5 * (np.cross(R[:, 0], R_d[:, 0]) + np.cross(R[:, 1], R_d[:, 1]) + np.cross(R[:, 2], R_d[:, 2]))
+    M = R_d @ R.T
+    return 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
 
 
 def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
@@ -149,7 +161,7 @@ def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
     v = np.empty(12)
     v[0:6] = target.v_absd
     p_reld_w = pose.R_abs @ target.p_reld_abs
-    v[6:9] = pose.R_abs @ target.pd_reld_abs + np.cross(target.v_absd[3:6], p_reld_w)
+    v[6:9] = pose.R_abs @ target.pd_reld_abs + cross3(target.v_absd[3:6], p_reld_w)
     v[9:12] = pose.R_1 @ target.w_reld_1
     return v
 
@@ -159,7 +171,9 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = 0.02) -> Vec:
 
     The damping lambda^2 grows smoothly from 0 as the smallest singular value of J falls below
     ``sigma_min`` (Nakamura-Hanafusa / Chiaverini style), so away from singularities this is the exact
-    Moore-Penrose pseudo-inverse (for a square J, the inverse).
+    Moore-Penrose pseudo-inverse (for a square J, the inverse). A square J is first tried with an LU
+    solve (cheap); since |x| <= |b| / sigma_min(J), a result larger than |b| / sigma_min means J may be
+    near-singular, and the SVD path decides.
 
     Args:
         J: (m, n) Jacobian.
@@ -169,6 +183,13 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = 0.02) -> Vec:
     Returns:
         x (n,).
     """
+    if J.shape[0] == J.shape[1]:
+        try:
+            x = np.linalg.solve(J, b)
+        except np.linalg.LinAlgError:
+            x = None
+        if x is not None and np.all(np.isfinite(x)) and sigma_min * float(x @ x) ** 0.5 <= float(b @ b) ** 0.5:
+            return x
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     s_last = s[-1]
     lam2 = 0.0 if s_last >= sigma_min else (1.0 - (s_last / sigma_min) ** 2) * sigma_min**2

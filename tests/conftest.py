@@ -32,3 +32,23 @@ def kin(robot: Robot) -> ArmKinematics:
 @pytest.fixture()
 def rng() -> np.random.Generator:
     return np.random.default_rng(7)
+
+
+SHORT_TASK_S = 8.0
+
+
+@pytest.fixture(scope="session")
+def short_cmp(robot: Robot):  # type: ignore[no-untyped-def]
+    """A CMP learned on the real plant for an 8 s version of the task (the pipeline as in the paper)."""
+    from app.learning import LearnConfig, learn_cmp
+    from app.trajectory import TaskSpec
+
+    cmp, run = learn_cmp(robot, LearnConfig(task=TaskSpec(duration_s=SHORT_TASK_S)))
+    return cmp, run
+
+
+@pytest.fixture(scope="session")
+def short_reference(robot: Robot, short_cmp):  # type: ignore[no-untyped-def]
+    from app.experiment import reference_from_cmp
+
+    return reference_from_cmp(robot, short_cmp[0])

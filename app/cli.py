@@ -1,0 +1,203 @@
+"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+
+from app.errors import BimanualCmpError
+
+VARIANT_NAMES = ("none", "rec", "biman", "vft", "entire")
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float (NaN and inf are refused with a message)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    value = finite_float(text)
+    if value < 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = finite_float(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def direction(text: str) -> tuple[float, float, float]:
+    """argparse type: 'X,Y,Z', three finite numbers not all zero."""
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r} must be three comma-separated numbers, e.g. 0,1,0")
+    x, y, z = (finite_float(p.strip()) for p in parts)
+    if x == y == z == 0.0:
+        raise argparse.ArgumentTypeError("the push direction must not be zero")
+    return (x, y, z)
+
+
+def port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"{value} is not a port in 1-65535")
+    return value
+
+
+def add_push_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--push-arm", choices=("left", "right"), default="left", help="arm to push (default left)")
+    p.add_argument("--push-dir", type=direction, default=(0.0, 1.0, 0.0), help="world direction X,Y,Z (default 0,1,0)")
+    p.add_argument("--push-peak", type=nonnegative_float, default=20.0, help="peak force [N]; 0: no push (default 20)")
+    p.add_argument("--push-start", type=nonnegative_float, default=7.0, help="start of the push [s] (default 7)")
+    p.add_argument("--push-duration", type=positive_float, default=4.0, help="length of the push [s] (default 4)")
+    p.add_argument("--load", type=nonnegative_float, default=2.5, help="load per arm [kg] (default 2.5)")
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m app", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("learn", help="learn the CMPs into the data folder")
+    p.add_argument("--load", type=nonnegative_float, nargs="+", default=[2.5], help="loads [kg] (default 2.5)")
+    p.add_argument("--out", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+
+    p = sub.add_parser("experiment", help="one scripted experiment")
+    p.add_argument("--variant", choices=VARIANT_NAMES, required=True)
+    add_push_arguments(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("table", help="reproduce Table I and the paper's figures")
+    p.add_argument("--out", default="out", help="output folder (default ./out)")
+    add_push_arguments(p)
+
+    p = sub.add_parser("bench", help="timings: bare mj_step, control tick, real-time factor")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
+
+    p = sub.add_parser("serve", help="the live demo")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=port, default=8000)
+    p.add_argument("--viser-port", type=port, default=8080)
+    p.add_argument("--data", default=None)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args, parser)
+    except BimanualCmpError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2 if isinstance(exc, ValueError | KeyError) else 1
+
+
+def print_result(result: dict[str, object], as_json: bool) -> None:
+    """One JSON object on one line, or aligned ``key: value`` lines for people."""
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        print(f"{key:>{width}}: {value:.4g}" if isinstance(value, float) else f"{key:>{width}}: {value}")
+
+
+def push_from_args(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from app.experiment import PushProfile
+
+    if args.push_peak == 0.0:
+        return None
+    return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
+
+
+def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.learning import load_or_learn
+
+    for load in args.load:
+        if load > 10.0:
+            parser.error(f"--load {load} is beyond 10 kg")
+    from tqdm import tqdm
+
+    for load in args.load:
+        with tqdm(total=100, desc=f"learning CMP for {load:.2f} kg", unit="%") as bar:
+
+            def progress(k: int, n: int, bar: tqdm = bar) -> None:
+                bar.n = int(100 * k / max(n, 1))
+                bar.refresh()
+
+            _, cmp, path = load_or_learn(load, args.redundant, args.out, progress, relearn=True)
+            bar.n = 100
+            bar.refresh()
+        rms_q = max(cmp.fit_rms["q_rad"])
+        rms_tau = max(cmp.fit_rms["tau_nm"])
+        print(f"saved {path} (fit RMS: q {rms_q:.2e} rad, tau {rms_tau:.2e} Nm)")
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.experiment import run_experiment
+    from app.learning import load_or_learn
+
+    push = push_from_args(args)
+    robot, cmp, _ = load_or_learn(args.load, folder=args.data)
+    if push is not None and push.start_s > cmp.duration_s:
+        parser.error(f"--push-start {push.start_s} is after the end of the task ({cmp.duration_s:.1f} s)")
+    result, _, _ = run_experiment(robot, cmp, args.variant, push)
+    result["load_kg"] = args.load
+    print_result(result, args.json)
+    return 0
+
+
+def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.report import write_table
+
+    push = push_from_args(args)
+    if push is None:
+        parser.error("the table needs a push: --push-peak must be > 0")
+    paths = write_table(args.out, push, args.load, args.data)
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.bench import run_bench
+
+    if not 100 <= args.ticks <= 1_000_000:
+        parser.error("--ticks must be in [100, 1000000]")
+    print_result(run_bench(args.ticks), args.json)
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.server import serve
+
+    if args.port == args.viser_port:
+        parser.error("--port and --viser-port must differ")
+    return serve(args.host, args.port, args.viser_port, args.data)
+
+
+COMMANDS = {
+    "learn": cmd_learn,
+    "experiment": cmd_experiment,
+    "table": cmd_table,
+    "bench": cmd_bench,
+    "serve": cmd_serve,
+}

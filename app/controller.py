@@ -1,0 +1,376 @@
+"""The bimanual CMP controller (paper eqs. kuka_ctrl2, torque_ctrler, vft_final, final_ctrl).
+
+Per arm i, with ``f_dyn`` the robot's own dynamics (pinocchio, no load):
+
+    tau_u   = K_q (q_d - q) + D_q (qd_d - qd) + f_dyn(q, qd, qdd_d) + tau_ff
+    tau_ff  = tau_rec + tau_biman + tau_vft
+
+* ``tau_rec``: the CMP's learned task torque at the current time (phase).
+* ``tau_biman = J^T (K_task e + D_task e_dot)``, the symmetric controller on the 12-D task.
+* ``tau_vft = [J_1^T f_2; J_2^T f_1]`` with ``f_i = (J_i^+)^T dtau_i`` the estimated external wrench on
+  arm i and ``dtau_i = tau_expected,i - tau_measured,i``.
+
+Sign of tau_vft: our torque sensors read the torque a joint transmits to its link, so a force ``F``
+pushing arm i gives ``dtau_i = J_i^T F`` and ``f_i`` is that push in the world. Adding ``J_2^T f_1`` to
+arm 2 pushes it the *same* way arm 1 is pushed, which is what the paper's ``- tau_vft`` does with its
+sensor's opposite sign. So here the term is added; the variants keep the paper's names.
+
+The controller sees only what a real robot's controller sees: time, q, qd and measured torques.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Literal, NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from app.errors import InputError, UnknownNameError
+from app.kinematics import ArmKinematics, TaskTarget, cross3, damped_pinv_solve, task_error
+from app.robot import ARMS, Robot
+
+ExpectedTorque = Literal["posture", "recorded"]
+#: Cut-off of the joint acceleration estimate used in the expected torque [Hz].
+ACCEL_CUTOFF_HZ = 20.0
+
+
+class Switches(NamedTuple):
+    """Which feed-forward terms are on."""
+
+    tau_rec: bool
+    tau_biman: bool
+    tau_vft: bool
+
+
+#: The paper's variants (Table I columns) plus ``none`` (tau_ff = 0).
+VARIANTS: dict[str, Switches] = {
+    "none": Switches(False, False, False),
+    "rec": Switches(True, False, False),
+    "biman": Switches(True, True, False),
+    "vft": Switches(True, False, True),
+    "entire": Switches(True, True, True),
+}
+
+
+def variant_switches(variant: str) -> Switches:
+    """The switches of a named variant, or UnknownNameError listing the variants."""
+    if variant not in VARIANTS:
+        raise UnknownNameError("variant", variant, tuple(VARIANTS))
+    return VARIANTS[variant]
+
+
+def _check_gain(name: str, value: float, upper: float) -> None:
+    if not (isinstance(value, int | float) and np.isfinite(value) and 0.0 <= value <= upper):
+        raise InputError(f"{name} must be a finite number in [0, {upper:g}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class Gains:
+    """All gains, in SI units. Defaults: the paper's K_q, and K_abs << K_rel.
+
+    The relative orientation gain is 0 by default: the paper controlled the relative position only.
+    D_q is set per joint from a damping ratio and the robot's own inertia at home, as the LWR-4's
+    joint impedance mode does.
+    """
+
+    K_q_nm_per_rad: float = 25.0
+    damping_ratio: float = 0.7
+    K_abs_pos_n_per_m: float = 20.0
+    K_abs_rot_nm_per_rad: float = 1.0
+    K_rel_pos_n_per_m: float = 2000.0
+    K_rel_rot_nm_per_rad: float = 0.0
+    D_abs_pos_ns_per_m: float = 10.0
+    D_abs_rot_nms_per_rad: float = 0.5
+    D_rel_pos_ns_per_m: float = 80.0
+    D_rel_rot_nms_per_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_gain("K_q_nm_per_rad", self.K_q_nm_per_rad, 5000.0)
+        _check_gain("damping_ratio", self.damping_ratio, 5.0)
+        _check_gain("K_abs_pos_n_per_m", self.K_abs_pos_n_per_m, 5000.0)
+        _check_gain("K_abs_rot_nm_per_rad", self.K_abs_rot_nm_per_rad, 500.0)
+        _check_gain("K_rel_pos_n_per_m", self.K_rel_pos_n_per_m, 5000.0)
+        _check_gain("K_rel_rot_nm_per_rad", self.K_rel_rot_nm_per_rad, 500.0)
+        _check_gain("D_abs_pos_ns_per_m", self.D_abs_pos_ns_per_m, 1000.0)
+        _check_gain("D_abs_rot_nms_per_rad", self.D_abs_rot_nms_per_rad, 100.0)
+        _check_gain("D_rel_pos_ns_per_m", self.D_rel_pos_ns_per_m, 1000.0)
+        _check_gain("D_rel_rot_nms_per_rad", self.D_rel_rot_nms_per_rad, 100.0)
+
+    def K_task(self) -> np.ndarray:
+        """The 12 diagonal task stiffnesses [N/m, Nm/rad]: abs pos, abs rot, rel pos, rel rot."""
+        return np.repeat(
+            [self.K_abs_pos_n_per_m, self.K_abs_rot_nm_per_rad, self.K_rel_pos_n_per_m, self.K_rel_rot_nm_per_rad],
+            3,
+        )
+
+    def D_task(self) -> np.ndarray:
+        """The 12 diagonal task dampings [N s/m, Nm s/rad]."""
+        return np.repeat(
+            [
+                self.D_abs_pos_ns_per_m,
+                self.D_abs_rot_nms_per_rad,
+                self.D_rel_pos_ns_per_m,
+                self.D_rel_rot_nms_per_rad,
+            ],
+            3,
+        )
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains, switches and options of the controller.
+
+    Args:
+        gains: see Gains.
+        switches: which feed-forward terms are on.
+        expected_torque: "recorded" uses f_dyn + tau_rec as the expected torque (the paper); "posture"
+            re-expresses the learned load torque at the actual posture (see expected_load_torque).
+    """
+
+    gains: Gains = field(default_factory=Gains)
+    switches: Switches = VARIANTS["entire"]
+    expected_torque: ExpectedTorque = "posture"
+
+    def __post_init__(self) -> None:
+        if self.expected_torque not in ("posture", "recorded"):
+            raise UnknownNameError("expected_torque", self.expected_torque, ("posture", "recorded"))
+
+    def with_variant(self, variant: str) -> ControllerConfig:
+        return replace(self, switches=variant_switches(variant))
+
+
+# -- the pure laws ---------------------------------------------------------------------------------
+
+
+def joint_impedance(
+    K_q: np.ndarray | float, D_q: np.ndarray, q_d: np.ndarray, q: np.ndarray, qd_d: np.ndarray, qd: np.ndarray
+) -> np.ndarray:
+    """Eq. kuka_ctrl (without f_dyn): K_q (q_d - q) + D_q (qd_d - qd) [Nm]."""
+    return K_q * (q_d - q) + D_q * (qd_d - qd)
+
+
+def symmetric_task_torque(
+    J: np.ndarray, K_task: np.ndarray, e: np.ndarray, D_task: np.ndarray, e_dot: np.ndarray
+) -> np.ndarray:
+    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q)."""
+    return J.T @ (K_task * e + D_task * e_dot)
+
+
+def external_wrench(J_i: np.ndarray, dtau_i: np.ndarray) -> np.ndarray:
+    """Eq. virtual_work_inverse: f_e = (J_i^+)^T dtau_i, the wrench [N, Nm] at arm i's TCP, world frame."""
+    return damped_pinv_solve(J_i.T, dtau_i)
+
+
+def virtual_force_translation(J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray, f_2: np.ndarray) -> np.ndarray:
+    """Eq. vft_final with our sensor sign: [J_1^T f_2; J_2^T f_1] [Nm]."""
+    return np.concatenate((J_1.T @ f_2, J_2.T @ f_1))
+
+
+def expected_load_torque(
+    J_actual: np.ndarray, R_actual: np.ndarray, wrench_d: np.ndarray, r_flange: np.ndarray
+) -> np.ndarray:
+    """The learned load torque re-expressed at the actual posture [Nm].
+
+    The load's gravity is a constant world force F; its moment about the TCP is (R r) x F with r the
+    load's lever in the flange frame. ``wrench_d = [F; m]`` and ``r_flange`` are recovered once from
+    tau_rec at the desired posture (see reference_wrenches); here they are mapped with J(q)^T.
+    """
+    F = wrench_d[:3]
+    w = np.empty(6)
+    w[:3] = F
+    w[3:] = cross3(R_actual @ r_flange, F)
+    return J_actual.T @ w
+
+
+def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Clamp to the torque limits; also say whether any joint was clamped."""
+    clamped = np.clip(tau, -tau_max, tau_max)
+    return clamped, bool(np.any(clamped != tau))
+
+
+# -- the reference built from a CMP ---------------------------------------------------------------
+
+
+class Reference(NamedTuple):
+    """The CMP tabulated at the control rate, with the task targets it implies.
+
+    t_s (N,); q_d, qd_d, qdd_d, tau_rec (N, n_q); p_absd, p_reld_abs (N, 3); R_absd, R_reld (N, 3, 3);
+    v_d (N, 12) the desired task velocity; wrench_d (N, 2, 6) and r_flange (N, 2, 3) the load's wrench
+    at each TCP and its lever in the flange frame, recovered from tau_rec at q_d.
+    """
+
+    dt_s: float
+    t_s: np.ndarray
+    q_d: np.ndarray
+    qd_d: np.ndarray
+    qdd_d: np.ndarray
+    tau_rec: np.ndarray
+    p_absd: np.ndarray
+    R_absd: np.ndarray
+    p_reld_abs: np.ndarray
+    R_reld: np.ndarray
+    v_d: np.ndarray
+    wrench_d: np.ndarray
+    r_flange: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
+
+    def row(self, t_s: float) -> int:
+        """The table row for time t_s (clamped: after the end the reference holds)."""
+        return int(min(max(round(t_s / self.dt_s), 0), len(self.t_s) - 1))
+
+    def target(self, k: int) -> TaskTarget:
+        zero = np.zeros(3)
+        return TaskTarget(
+            self.p_absd[k], self.R_absd[k], self.p_reld_abs[k], self.R_reld[k], self.v_d[k, :6], zero, zero
+        )
+
+
+def load_lever(F: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """The lever r (perpendicular to F) with m = r x F: r = F x m / |F|^2 [m]; 0 for a negligible F."""
+    f2 = float(F @ F)
+    return np.zeros(3) if f2 < 1e-6 else cross3(F, m) / f2
+
+
+def build_reference(
+    kin: ArmKinematics,
+    t_s: np.ndarray,
+    q_d: np.ndarray,
+    qd_d: np.ndarray,
+    qdd_d: np.ndarray,
+    tau_rec: np.ndarray,
+) -> Reference:
+    """Tabulate the task targets and load wrenches implied by joint references and learned torques."""
+    n = len(t_s)
+    if n < 2:
+        raise InputError("a reference needs at least two samples")
+    shapes = {a.shape for a in (q_d, qd_d, qdd_d, tau_rec)}
+    if shapes != {(n, kin.robot.n_q)}:
+        raise InputError(f"reference arrays must all be ({n}, {kin.robot.n_q}), got {shapes}")
+    p_absd = np.empty((n, 3))
+    R_absd = np.empty((n, 3, 3))
+    p_reld = np.empty((n, 3))
+    R_reld = np.empty((n, 3, 3))
+    v_d = np.empty((n, 12))
+    wrench = np.empty((n, 2, 6))
+    lever = np.empty((n, 2, 3))
+    slices = [kin.robot.arm_slice(a) for a in ARMS]
+    for k in range(n):
+        pose, J, tcps = kin.task(q_d[k], check=False)
+        p_absd[k], R_absd[k] = pose.p_abs, pose.R_abs
+        p_reld[k], R_reld[k] = pose.R_abs.T @ pose.p_rel, pose.R_rel
+        v_d[k] = J @ qd_d[k]
+        for i, (tcp, sl) in enumerate(zip(tcps, slices, strict=True)):
+            w = external_wrench(tcp.J, tau_rec[k, sl])  # J^T w = tau_rec
+            wrench[k, i] = w
+            lever[k, i] = tcp.R.T @ load_lever(w[:3], w[3:])
+    dt = float(t_s[1] - t_s[0])
+    return Reference(dt, t_s, q_d, qd_d, qdd_d, tau_rec, p_absd, R_absd, p_reld, R_reld, v_d, wrench, lever)
+
+
+# -- the controller --------------------------------------------------------------------------------
+
+
+class ControlTerms(NamedTuple):
+    """Everything one tick computed, each (n_q,) unless noted, for the plant, the UI and the logs."""
+
+    tau_u: np.ndarray
+    tau_impedance: np.ndarray
+    f_dyn: np.ndarray
+    tau_rec: np.ndarray
+    tau_biman: np.ndarray
+    tau_vft: np.ndarray
+    tau_ff: np.ndarray
+    tau_expected: np.ndarray
+    dtau: np.ndarray
+    wrench_est: np.ndarray  # (2, 6) estimated external wrench per arm [N, Nm], world frame
+    e_task: np.ndarray  # (12,) task error [m, rad]
+    q_d: np.ndarray
+    saturated: bool
+
+
+class Controller:
+    """Holds the pinocchio workspace and the reference; ``step`` is one 1 kHz tick."""
+
+    def __init__(self, robot: Robot, reference: Reference, config: ControllerConfig | None = None) -> None:
+        self.robot = robot
+        self.kin = ArmKinematics(robot)
+        self.reference = reference
+        self.config = config or ControllerConfig()
+        self._pin_data = robot.pin_model.createData()
+        self._slices = tuple(robot.arm_slice(a) for a in ARMS)
+        M = pin.crba(robot.pin_model, self._pin_data, robot.q_home)
+        self._M_home_diag = np.diag(M).copy()
+        self.dt_s = reference.dt_s
+        self._accel_alpha = 1.0 - np.exp(-2.0 * np.pi * ACCEL_CUTOFF_HZ * self.dt_s)
+        self.reset()
+        self.set_config(self.config)
+
+    def set_config(self, config: ControllerConfig) -> None:
+        """Switch gains, switches or options; takes effect on the next tick."""
+        self.config = config
+        g = config.gains
+        self._K_q = g.K_q_nm_per_rad
+        self._D_q = 2.0 * g.damping_ratio * np.sqrt(g.K_q_nm_per_rad * self._M_home_diag)
+        self._K_task = g.K_task()
+        self._D_task = g.D_task()
+
+    def reset(self) -> None:
+        """Forget the filter state (call when the plant is reset)."""
+        self._qd_prev: np.ndarray | None = None
+        self._qdd_est = np.zeros(self.robot.n_q)
+
+    def _estimate_acceleration(self, qd: np.ndarray) -> np.ndarray:
+        """First-order low-passed finite difference of qd [rad/s^2] (cut-off ACCEL_CUTOFF_HZ)."""
+        if self._qd_prev is not None:
+            raw = (qd - self._qd_prev) / self.dt_s
+            self._qdd_est += self._accel_alpha * (raw - self._qdd_est)
+        self._qd_prev = qd.copy()
+        return self._qdd_est
+
+    def step(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray) -> ControlTerms:
+        """One control tick: measured state in, every torque term out (limits applied to tau_u)."""
+        robot, ref, sw = self.robot, self.reference, self.config.switches
+        k = ref.row(t_s)
+        q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
+        pose, J, tcps = self.kin.task(q, check=False)
+        rnea = pin.rnea(robot.pin_model, self._pin_data, q, qd, qdd_d)
+        f_dyn = rnea + robot.damping * qd
+        tau_imp = joint_impedance(self._K_q, self._D_q, q_d, q, qd_d, qd)
+        tau_rec = ref.tau_rec[k] if sw.tau_rec else np.zeros(robot.n_q)
+
+        e = task_error(pose, ref.target(k))
+        e_dot = ref.v_d[k] - J @ qd
+        tau_biman = (
+            symmetric_task_torque(J, self._K_task, e, self._D_task, e_dot) if sw.tau_biman else np.zeros(robot.n_q)
+        )
+
+        # expected link-side torque: the robot's rigid-body dynamics (no rotor inertia) at the measured
+        # motion (acceleration from filtered differences of qd) plus the load
+        qdd_est = self._estimate_acceleration(qd)
+        tau_expected = pin.rnea(robot.pin_model, self._pin_data, q, qd, qdd_est) - robot.armature * qdd_est
+        if self.config.expected_torque == "posture":
+            for i, (tcp, sl) in enumerate(zip(tcps, self._slices, strict=True)):
+                tau_expected[sl] += expected_load_torque(tcp.J, tcp.R, ref.wrench_d[k, i], ref.r_flange[k, i])
+        else:
+            tau_expected += ref.tau_rec[k]
+        dtau = tau_expected - tau_measured
+        wrench = np.stack([external_wrench(tcp.J, dtau[sl]) for tcp, sl in zip(tcps, self._slices, strict=True)])
+        tau_vft = (
+            virtual_force_translation(tcps[0].J, tcps[1].J, wrench[0], wrench[1]) if sw.tau_vft else np.zeros(robot.n_q)
+        )
+        tau_ff = tau_rec + tau_biman + tau_vft
+        tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, robot.tau_max_nm)
+        return ControlTerms(
+            tau_u, tau_imp, f_dyn, tau_rec, tau_biman, tau_vft, tau_ff, tau_expected, dtau, wrench, e, q_d, saturated
+        )
+
+
+def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:
+    """The safe stop: gravity of the robot, the learned load torque held, and strong joint damping [Nm]."""
+    g = pin.computeGeneralizedGravity(robot.pin_model, pin_data, q)
+    tau, _ = saturate(g + tau_rec - 20.0 * qd, robot.tau_max_nm)
+    return tau

@@ -1,0 +1,220 @@
+"""Offline experiments: the controller variants under scripted pushes, faster than real time.
+
+One episode runs the CMP's task once in the plant with one controller variant, optionally with a
+smooth force bump on one arm, and records every tick. The metrics are the paper's Table I (absolute
+and relative position error at the maximum perturbation, perturbation force estimated from the
+measured joint torques) plus what only a simulation knows: the true applied force.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from app.cmp import CMP
+from app.controller import Controller, ControllerConfig, Reference, build_reference, variant_switches
+from app.errors import DivergenceError, InputError
+from app.kinematics import ArmKinematics
+from app.robot import ARMS, Robot, check_arm
+from app.sim import MAX_PUSH_N, Plant, SensorConfig
+
+
+@dataclass(frozen=True)
+class PushProfile:
+    """A smooth force bump F(t) = peak sin^2(pi (t - start) / duration) along a world direction.
+
+    Args:
+        arm: "left" or "right".
+        direction: world direction (normalised here).
+        peak_n: peak force [N]; 0 means no push.
+        start_s: start time [s].
+        duration_s: length of the bump [s].
+    """
+
+    arm: str = "left"
+    direction: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    peak_n: float = 20.0
+    start_s: float = 7.0
+    duration_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        check_arm(self.arm)
+        d = np.asarray(self.direction, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
+            raise InputError(f"push direction must be three finite numbers, not all zero; got {self.direction!r}")
+        if not (np.isfinite(self.peak_n) and 0.0 <= self.peak_n <= MAX_PUSH_N):
+            raise InputError(f"push peak must be in [0, {MAX_PUSH_N:.0f}] N, got {self.peak_n}")
+        if not (np.isfinite(self.start_s) and self.start_s >= 0.0):
+            raise InputError(f"push start must be a time >= 0 s, got {self.start_s}")
+        if not (np.isfinite(self.duration_s) and 0.01 <= self.duration_s <= 600.0):
+            raise InputError(f"push duration must be in [0.01, 600] s, got {self.duration_s}")
+
+    def unit(self) -> np.ndarray:
+        d = np.asarray(self.direction, dtype=float)
+        return d / np.linalg.norm(d)
+
+    def magnitude_n(self, t_s: float) -> float:
+        s = (t_s - self.start_s) / self.duration_s
+        return 0.0 if not 0.0 < s < 1.0 else float(self.peak_n * np.sin(np.pi * s) ** 2)
+
+
+class Episode(NamedTuple):
+    """Every tick of one run. Arrays are (N, ...) over ticks."""
+
+    variant: str
+    t_s: np.ndarray
+    e_task: np.ndarray  # (N, 12)
+    push_n: np.ndarray  # (N, 2, 3) true applied force per arm
+    wrench_est: np.ndarray  # (N, 2, 6) estimated external wrench per arm
+    tcp_m: np.ndarray  # (N, 2, 3) TCP positions
+    tau_terms: np.ndarray  # (N, 5, n_q): tau_rec, tau_biman, tau_vft, tau_ff, tau_u
+    q: np.ndarray
+    q_d: np.ndarray
+    diverged: bool
+    saturated_ticks: int
+    wall_s: float
+
+
+TAU_TERM_NAMES = ("tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u")
+
+
+def reference_from_cmp(robot: Robot, cmp: CMP) -> Reference:
+    """The controller's 1 kHz reference table from a CMP."""
+    table = cmp.tabulate(robot.mj_model.opt.timestep)
+    return build_reference(ArmKinematics(robot), table.t_s, table.q_d, table.qd_d, table.qdd_d, table.tau_f)
+
+
+def run_episode(
+    robot: Robot,
+    reference: Reference,
+    config: ControllerConfig,
+    variant: str,
+    push: PushProfile | None = None,
+    sensor: SensorConfig | None = None,
+    duration_s: float | None = None,
+) -> Episode:
+    """Run the task once with one variant (and optionally a push), recording every tick."""
+    config = config.with_variant(variant)
+    controller = Controller(robot, reference, config)
+    plant = Plant(robot, sensor)
+    meas = plant.reset(reference.q_d[0])
+    n = round((duration_s or reference.duration_s) / plant.dt_s)
+    nq = robot.n_q
+    t = np.empty(n)
+    e = np.zeros((n, 12))
+    push_n = np.zeros((n, 2, 3))
+    wrench = np.zeros((n, 2, 6))
+    tcp = np.zeros((n, 2, 3))
+    terms = np.zeros((n, 5, nq))
+    q, q_d = np.zeros((n, nq)), np.zeros((n, nq))
+    arm_index = ARMS.index(push.arm) if push is not None else 0
+    unit = push.unit() if push is not None else np.zeros(3)
+    diverged, saturated = False, 0
+    wall0 = time.perf_counter()
+    k = 0
+    try:
+        for k in range(n):
+            c = controller.step(meas.t_s, meas.q, meas.qd, meas.tau_measured)
+            f = unit * push.magnitude_n(meas.t_s) if push is not None else None
+            if f is not None:
+                plant.set_push(push.arm, f)  # type: ignore[union-attr]
+                push_n[k, arm_index] = f
+            t[k] = meas.t_s
+            e[k], wrench[k], q[k], q_d[k] = c.e_task, c.wrench_est, meas.q, c.q_d
+            terms[k] = (c.tau_rec, c.tau_biman, c.tau_vft, c.tau_ff, c.tau_u)
+            tcp_now = plant.tcp_positions_m()
+            tcp[k] = (tcp_now["left"], tcp_now["right"])
+            saturated += c.saturated
+            meas = plant.step(c.tau_u)
+            if np.abs(meas.qd).max() > 3.0 * robot.qd_max_rad_s.max():
+                raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
+        k = n
+    except DivergenceError:
+        diverged = True
+    wall = time.perf_counter() - wall0
+    sl = slice(0, k)
+    return Episode(
+        variant, t[sl], e[sl], push_n[sl], wrench[sl], tcp[sl], terms[sl], q[sl], q_d[sl], diverged, saturated, wall
+    )
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    """The metrics of one variant: Table I's and the rest (see metrics())."""
+
+    values: dict[str, Any] = field(default_factory=dict)
+
+
+def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[str, Any]:
+    """Table I metrics at the maximum perturbation, plus tracking, compliance and the true force.
+
+    abs_error_m, rel_error_m: |e_abs| and |e_rel| (position parts) at the tick of the largest applied
+    force; perturbation_n: the estimated force on the pushed arm there; applied_n: the true force;
+    tracking_*: the largest errors of the run without the push; compliance_m_per_n: the absolute
+    displacement per newton; rel_rejection_m_per_n: the relative error per newton;
+    other_arm_along_push_m: how far the *other* TCP moved along the push direction (vs the free run).
+    """
+    out: dict[str, Any] = {
+        "variant": pushed.variant,
+        "tracking_abs_max_m": float(np.linalg.norm(free.e_task[:, 0:3], axis=1).max()) if len(free.t_s) else None,
+        "tracking_rel_max_m": float(np.linalg.norm(free.e_task[:, 6:9], axis=1).max()) if len(free.t_s) else None,
+        "diverged": pushed.diverged or free.diverged,
+        "saturated_ticks": int(pushed.saturated_ticks),
+    }
+    if push is None or push.peak_n == 0.0 or pushed.diverged:
+        k = len(pushed.t_s) - 1 if pushed.diverged else int(np.argmax(np.linalg.norm(pushed.e_task[:, 6:9], axis=1)))
+        out.update(
+            abs_error_m=float(np.linalg.norm(pushed.e_task[k, 0:3])),
+            rel_error_m=float(np.linalg.norm(pushed.e_task[k, 6:9])),
+            perturbation_n=float(np.linalg.norm(pushed.wrench_est[k, :, :3], axis=1).max()),
+            applied_n=0.0,
+        )
+        return out
+    i = ARMS.index(push.arm)
+    applied = np.linalg.norm(pushed.push_n[:, i], axis=1)
+    k = int(np.argmax(applied))
+    other = 1 - i
+    kf = min(k, len(free.t_s) - 1)
+    other_shift = pushed.tcp_m[k, other] - free.tcp_m[kf, other]
+    pushed_shift = pushed.tcp_m[k, i] - free.tcp_m[kf, i]
+    abs_err = float(np.linalg.norm(pushed.e_task[k, 0:3]))
+    rel_err = float(np.linalg.norm(pushed.e_task[k, 6:9]))
+    estimated = pushed.wrench_est[k, i, :3]
+    out.update(
+        abs_error_m=abs_err,
+        rel_error_m=rel_err,
+        perturbation_n=float(np.linalg.norm(estimated)),
+        applied_n=float(applied[k]),
+        estimate_error_n=float(np.linalg.norm(estimated - pushed.push_n[k, i])),
+        t_peak_s=float(pushed.t_s[k]),
+        compliance_m_per_n=abs_err / float(applied[k]),
+        rel_rejection_m_per_n=rel_err / float(applied[k]),
+        pushed_arm_along_push_m=float(pushed_shift @ push.unit()),
+        other_arm_along_push_m=float(other_shift @ push.unit()),
+    )
+    return out
+
+
+def run_experiment(
+    robot: Robot,
+    cmp: CMP,
+    variant: str,
+    push: PushProfile | None,
+    config: ControllerConfig | None = None,
+    reference: Reference | None = None,
+) -> tuple[dict[str, Any], Episode, Episode]:
+    """A pushed run and the same run without the push; returns (metrics, pushed, free)."""
+    variant_switches(variant)
+    config = config or ControllerConfig()
+    reference = reference or reference_from_cmp(robot, cmp)
+    wall0 = time.perf_counter()
+    free = run_episode(robot, reference, config, variant, None)
+    pushed = free if push is None or push.peak_n == 0.0 else run_episode(robot, reference, config, variant, push)
+    result = metrics(pushed, free, push)
+    sim_s = float(pushed.t_s[-1] - pushed.t_s[0] + 0.001) + (0 if pushed is free else float(free.t_s[-1] + 0.001))
+    wall = time.perf_counter() - wall0
+    result.update(sim_s=sim_s, wall_s=wall, realtime_factor=sim_s / wall if wall > 0 else None)
+    return result, pushed, free

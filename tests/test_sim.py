@@ -1,0 +1,100 @@
+"""The plant: torque sensors against independent computations, pushes, divergence."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from app.errors import DivergenceError, InputError, UnknownNameError
+from app.kinematics import ArmKinematics
+from app.robot import ARMS, Robot
+from app.sim import Plant, SensorConfig
+
+
+def test_sensor_reads_the_actuator_torque_at_rest(robot: Robot) -> None:
+    plant = Plant(robot)
+    hold = plant.data.qfrc_bias[robot.dof_ids].copy()
+    for _ in range(3):
+        meas = plant.step(hold)
+    np.testing.assert_allclose(meas.tau_measured, plant.data.qfrc_actuator[robot.dof_ids], atol=1e-9)
+    assert np.abs(meas.qd).max() < 1e-9
+
+
+def test_sensor_equals_the_link_side_generalized_force_in_motion(robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    # Independent: the joint transmits to its link what the motor gives minus rotor inertia and friction.
+    plant = Plant(robot)
+    d = plant.data
+    for _ in range(200):
+        tau = d.qfrc_bias[robot.dof_ids] + 5.0 * rng.standard_normal(robot.n_q)
+        meas = plant.step(tau)
+        dof = robot.dof_ids
+        link_side = d.qfrc_actuator[dof] + d.qfrc_passive[dof] + d.qfrc_constraint[dof] - robot.armature * d.qacc[dof]
+        np.testing.assert_allclose(meas.tau_measured, link_side, atol=1e-8)
+    assert np.abs(meas.qd).max() > 0.05  # the arms really moved
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_a_known_static_push_is_recovered_from_the_joint_torques(robot: Robot, arm: str) -> None:
+    plant = Plant(robot)
+    kin = ArmKinematics(robot)
+    q0 = robot.q_home.copy()
+    force = np.array([6.0, -9.0, 12.0])
+    plant.set_push(arm, force)
+    d = plant.data
+    meas = plant.measure()
+    for _ in range(3000):  # a stiff joint PD with the plant's own gravity: settles under the push
+        tau = 400.0 * (q0 - meas.q) - 40.0 * meas.qd + d.qfrc_bias[robot.dof_ids]
+        meas = plant.step(tau)
+    assert np.abs(meas.qd).max() < 1e-6
+    mujoco.mj_forward(plant.model, d)
+    gravity = d.qfrc_bias[robot.dof_ids]  # loaded plant, at rest: the expected link-side torque
+    sl = robot.arm_slice(arm)
+    tcp = kin.tcp_states(meas.q)[ARMS.index(arm)]
+    wrench = np.linalg.solve(tcp.J.T, (gravity - meas.tau_measured)[sl])
+    np.testing.assert_allclose(wrench[:3], force, atol=1e-3)
+    np.testing.assert_allclose(wrench[3:], 0.0, atol=1e-3)  # a push at the TCP has no moment about it
+
+
+def test_an_off_tcp_push_applies_its_moment(robot: Robot) -> None:
+    # Independent: mj_applyFT maps a force at a point to generalized forces on its own.
+    plant = Plant(robot)
+    m, d = plant.model, plant.data
+    force, point_local = np.array([3.0, 5.0, -4.0]), np.array([0.02, -0.05, 0.1])
+    mujoco.mj_forward(m, d)
+    base = d.qfrc_smooth.copy()
+    plant.set_push("right", force, point_local)
+    plant._apply_pushes()
+    mujoco.mj_forward(m, d)
+    body = robot.flange_body_id["right"]
+    point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ point_local
+    expected = np.zeros(m.nv)
+    mujoco.mj_applyFT(m, d, force, np.zeros(3), point, body, expected)
+    np.testing.assert_allclose(d.qfrc_smooth - base, expected, atol=1e-9)
+
+
+def test_sensor_noise_and_filter(robot: Robot) -> None:
+    noisy = Plant(robot, SensorConfig(noise_std_nm=0.5, seed=1))
+    filtered = Plant(robot, SensorConfig(noise_std_nm=0.5, cutoff_hz=5.0, seed=1))
+    hold = noisy.data.qfrc_bias[robot.dof_ids].copy()
+    raw = np.array([noisy.step(hold).tau_measured - hold for _ in range(500)])
+    smooth = np.array([filtered.step(hold).tau_measured - hold for _ in range(500)])
+    assert 0.4 < raw.std() < 0.6
+    assert smooth[200:].std() < 0.3 * raw.std()
+    with pytest.raises(InputError):
+        SensorConfig(noise_std_nm=-1.0)
+
+
+def test_bad_pushes_are_refused_and_divergence_is_caught(robot: Robot) -> None:
+    plant = Plant(robot)
+    with pytest.raises(InputError, match="finite"):
+        plant.set_push("left", np.array([np.nan, 0.0, 0.0]))
+    with pytest.raises(InputError, match="limit"):
+        plant.set_push("left", np.array([1e6, 0.0, 0.0]))
+    with pytest.raises(UnknownNameError):
+        plant.set_push("middle", np.zeros(3))
+    assert not plant.push_force_n("left").any()  # nothing was applied by the refused calls
+    with pytest.raises(DivergenceError):
+        plant.step(np.full(robot.n_q, np.nan))
+    meas = plant.reset()
+    np.testing.assert_allclose(meas.q, robot.q_home)
