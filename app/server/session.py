@@ -1,0 +1,506 @@
+"""The live session: the plant and the full controller at 1 kHz, paced to the wall clock.
+
+One thread steps the simulation. Everything else (the 3D scene, the API) talks to it through
+``submit`` (one command queue, applied at the start of the next tick) and reads ``snapshot`` (an
+immutable copy published at the scene rate) or ``history`` (decimated ring buffers for plots). The
+simulation state is never touched outside the loop thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from app.cmp import CMP
+from app.controller import Controller, ControllerConfig, Gains, Reference, Switches, safety_torque
+from app.errors import DivergenceError, InputError
+from app.experiment import PushProfile, reference_from_cmp
+from app.kinematics import task_pose
+from app.robot import ARMS, Robot, check_arm
+from app.server.runlog import RunRecorder, RunStore
+from app.sim import MAX_PUSH_N, Plant, SensorConfig
+
+#: Handle forces are clamped to this magnitude [N] before they reach the plant.
+MAX_HANDLE_FORCE_N = 60.0
+SNAPSHOT_EVERY_TICKS = 16  # about 60 Hz
+HISTORY_EVERY_TICKS = 20  # 50 Hz
+HISTORY_SECONDS = 20.0
+MAX_LAG_S = 0.25  # beyond this the loop stops trying to catch up and re-anchors its clock
+
+
+# -- commands --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SetSwitches:
+    switches: Switches
+
+
+@dataclass(frozen=True)
+class SetGains:
+    gains: Gains
+
+
+@dataclass(frozen=True)
+class SetHandleForce:
+    """A force from a drag handle [N, world]; None releases it. Clamped to MAX_HANDLE_FORCE_N."""
+
+    client: str
+    arm: str
+    force_n: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class ReleaseClient:
+    client: str
+
+
+@dataclass(frozen=True)
+class ScriptedPush:
+    """A push profile whose start is relative to the moment it is applied."""
+
+    push: PushProfile
+
+
+@dataclass(frozen=True)
+class Pause:
+    paused: bool
+
+
+@dataclass(frozen=True)
+class Reset:
+    pass
+
+
+@dataclass(frozen=True)
+class PlayTrajectory:
+    playing: bool
+
+
+@dataclass(frozen=True)
+class StartRecording:
+    decimation: int = 1
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class StopRecording:
+    pass
+
+
+Command = (
+    SetSwitches
+    | SetGains
+    | SetHandleForce
+    | ReleaseClient
+    | ScriptedPush
+    | Pause
+    | Reset
+    | PlayTrajectory
+    | StartRecording
+    | StopRecording
+)
+
+
+def clamp_force(force_n: np.ndarray, limit_n: float) -> np.ndarray:
+    """Scale a force down to at most limit_n [N]; non-finite forces are refused with InputError."""
+    f = np.asarray(force_n, dtype=float)
+    if f.shape != (3,) or not np.all(np.isfinite(f)):
+        raise InputError(f"force must be three finite numbers in N, got {force_n!r}")
+    norm = float(np.linalg.norm(f))
+    return f * (limit_n / norm) if norm > limit_n else f
+
+
+# -- what readers see ------------------------------------------------------------------------------
+class Snapshot(NamedTuple):
+    """An immutable copy of the state for the scene and the API."""
+
+    tick: int
+    sim_t_s: float
+    traj_t_s: float
+    paused: bool
+    playing: bool
+    safety_stop: bool
+    switches: Switches
+    gains: Gains
+    body_pos: np.ndarray  # (nbody, 3)
+    body_quat: np.ndarray  # (nbody, 4) wxyz
+    tcp_m: np.ndarray  # (2, 3)
+    applied_n: np.ndarray  # (2, 3)
+    estimated_n: np.ndarray  # (2, 3)
+    abs_pose: tuple[np.ndarray, np.ndarray]  # p [m], R of the actual absolute frame
+    abs_pose_d: tuple[np.ndarray, np.ndarray]
+    e_abs_m: float
+    e_rel_m: float
+    e_rel_rot_rad: float
+    terms: dict[str, np.ndarray]  # tau_rec, tau_biman, tau_vft, tau_ff, tau_u, tau_measured (n_q,)
+    q: np.ndarray
+    q_d: np.ndarray
+    recording: str | None
+
+
+@dataclass
+class LoopStats:
+    """Timing of the loop, measured in it."""
+
+    ticks: int = 0
+    started_wall: float = field(default_factory=time.perf_counter)
+    lag_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
+    tick_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
+    overruns: int = 0
+    rate_window: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2001))
+
+    def summary(self) -> dict[str, float]:
+        lag = np.array(self.lag_s) if self.lag_s else np.zeros(1)
+        tick = np.array(self.tick_s) if self.tick_s else np.zeros(1)
+        w = self.rate_window
+        rate = (len(w) - 1) / (w[-1] - w[0]) if len(w) > 1 and w[-1] > w[0] else 0.0
+        return {
+            "rate_hz": float(rate),
+            "lag_p50_ms": float(np.percentile(lag, 50) * 1e3),
+            "lag_p99_ms": float(np.percentile(lag, 99) * 1e3),
+            "tick_p50_us": float(np.percentile(tick, 50) * 1e6),
+            "tick_p99_us": float(np.percentile(tick, 99) * 1e6),
+            "overruns": float(self.overruns),
+            "ticks": float(self.ticks),
+        }
+
+
+LOG_COLUMNS_PER_JOINT = ("q", "q_d", "tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u", "tau_measured")
+
+
+def log_columns(robot: Robot) -> list[str]:
+    cols = ["t_s", "traj_t_s"]
+    for prefix in LOG_COLUMNS_PER_JOINT:
+        cols += [f"{prefix}[{name}]" for name in robot.joint_names]
+    for kind in ("applied_n", "estimated_n"):
+        cols += [f"{kind}[{arm}].{ax}" for arm in ARMS for ax in "xyz"]
+    cols += [f"e_abs.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
+    cols += [f"e_rel.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
+    cols += ["tau_rec_on", "tau_biman_on", "tau_vft_on"]
+    return cols
+
+
+class LiveSession:
+    """The real-time simulation of the demo (see the module docstring)."""
+
+    def __init__(
+        self,
+        robot: Robot,
+        cmp: CMP,
+        runs: RunStore,
+        config: ControllerConfig | None = None,
+        sensor: SensorConfig | None = None,
+        reference: Reference | None = None,
+    ) -> None:
+        self.robot = robot
+        self.cmp = cmp
+        self.runs = runs
+        self.reference = reference or reference_from_cmp(robot, cmp)
+        self.plant = Plant(robot, sensor)
+        self.controller = Controller(robot, self.reference, config or ControllerConfig())
+        self._pin_data = robot.pin_model.createData()
+        self._commands: queue.Queue[Command] = queue.Queue(maxsize=10_000)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._handles: dict[tuple[str, str], np.ndarray] = {}
+        self._scripted: tuple[PushProfile, float] | None = None  # (profile, start in sim time)
+        self._paused = False
+        self._playing = True
+        self._safety_stop = False
+        self._traj_t = 0.0
+        self._tick = 0
+        self._recorder: RunRecorder | None = None
+        self._record_tick = 0
+        self.stats = LoopStats()
+        self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=200)
+        n_hist = int(HISTORY_SECONDS * 1000 / HISTORY_EVERY_TICKS)
+        self._history: dict[str, collections.deque[Any]] = {
+            k: collections.deque(maxlen=n_hist)
+            for k in ("t_s", "e_abs_m", "e_rel_m", "applied_n", "estimated_n", "terms_joint")
+        }
+        self.history_joint = 0
+        self._meas = self.plant.reset(self.reference.q_d[0])
+        self._last_terms: Any = None
+        self._snapshot = self._make_snapshot(None)
+
+    # -- public API (any thread) -------------------------------------------------------------------
+    def submit(self, command: Command) -> None:
+        """Queue a command for the next tick (never blocks; a full queue is an InputError)."""
+        try:
+            self._commands.put_nowait(command)
+        except queue.Full:
+            raise InputError("the command queue is full; try again") from None
+
+    def snapshot(self) -> Snapshot:
+        return self._snapshot
+
+    def history(self) -> dict[str, list[Any]]:
+        with self._lock:
+            return {k: list(v) for k, v in self._history.items()}
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._recorder is not None:
+            self._recorder.stop()
+            self._recorder = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def event(self, kind: str, message: str) -> None:
+        self.events.append({"t_wall": time.time(), "sim_t_s": self.plant.t_s, "kind": kind, "message": message})
+
+    # -- the loop ----------------------------------------------------------------------------------
+    def _run(self) -> None:
+        dt = self.plant.dt_s
+        anchor = time.perf_counter()
+        k = 0
+        while not self._stop.is_set():
+            due = anchor + k * dt
+            now = time.perf_counter()
+            if now < due:
+                time.sleep(min(due - now, 0.002))
+                continue
+            lag = now - due
+            if lag > MAX_LAG_S:
+                self.stats.overruns += 1
+                anchor, k = now, 0
+                lag = 0.0
+            t0 = time.perf_counter()
+            self.tick()
+            self.stats.tick_s.append(time.perf_counter() - t0)
+            self.stats.lag_s.append(lag)
+            self.stats.rate_window.append(now)
+            self.stats.ticks += 1
+            k += 1
+
+    def tick(self) -> None:
+        """One control tick (also callable directly, without the thread, e.g. in tests)."""
+        self._apply_commands()
+        if self._paused:
+            self._publish(force=self._tick % SNAPSHOT_EVERY_TICKS == 0)
+            self._tick += 1
+            return
+        try:
+            self._step_once()
+        except DivergenceError as exc:
+            self.event("divergence", f"{exc}; the simulation was reset")
+            self._reset()
+        self._tick += 1
+
+    def _step_once(self) -> None:
+        robot, meas = self.robot, self._meas
+        terms = self.controller.step(self._traj_t, meas.q, meas.qd, meas.tau_measured)
+        tau_u = terms.tau_u
+        if self._safety_stop:
+            tau_u = safety_torque(robot, self._pin_data, meas.q, meas.qd, terms.tau_rec)
+            if np.abs(meas.qd).max() < 0.05:
+                self._safety_stop = False
+                self.event("resumed", "joint speeds back to rest; control resumed")
+        elif np.any(np.abs(meas.qd) > robot.qd_max_rad_s):
+            self._safety_stop = True
+            joint = robot.joint_names[int(np.argmax(np.abs(meas.qd) / robot.qd_max_rad_s))]
+            self.event("safety_stop", f"velocity limit exceeded at {joint}: gravity compensation and damping")
+        self._apply_forces()
+        self._meas = self.plant.step(tau_u)
+        if self._playing:
+            self._traj_t += self.plant.dt_s
+            if self._traj_t >= self.reference.duration_s:
+                self._traj_t = 0.0  # the task is a closed loop: start it again
+        self._last_terms = terms
+        self._record(terms)
+        self._publish(force=False)
+
+    # -- commands ----------------------------------------------------------------------------------
+    def _apply_commands(self) -> None:
+        while True:
+            try:
+                cmd = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                self._apply(cmd)
+            except Exception as exc:  # a bad command must never stop the loop
+                self.event("command_error", f"{type(cmd).__name__}: {exc}")
+
+    def _apply(self, cmd: Command) -> None:
+        if isinstance(cmd, SetSwitches):
+            self.controller.set_config(replace(self.controller.config, switches=cmd.switches))
+        elif isinstance(cmd, SetGains):
+            self.controller.set_config(replace(self.controller.config, gains=cmd.gains))
+        elif isinstance(cmd, SetHandleForce):
+            arm = check_arm(cmd.arm)
+            if cmd.force_n is None:
+                self._handles.pop((cmd.client, arm), None)
+            else:
+                self._handles[(cmd.client, arm)] = clamp_force(np.array(cmd.force_n), MAX_HANDLE_FORCE_N)
+        elif isinstance(cmd, ReleaseClient):
+            for key in [k for k in self._handles if k[0] == cmd.client]:
+                del self._handles[key]
+        elif isinstance(cmd, ScriptedPush):
+            self._scripted = (cmd.push, self.plant.t_s)
+        elif isinstance(cmd, Pause):
+            self._paused = cmd.paused
+        elif isinstance(cmd, Reset):
+            self._reset()
+            self.event("reset", "reset to the start of the task")
+        elif isinstance(cmd, PlayTrajectory):
+            self._playing = cmd.playing
+        elif isinstance(cmd, StartRecording):
+            if self._recorder is not None:
+                self._recorder.stop()
+            self._recorder = RunRecorder(
+                self.runs,
+                log_columns(self.robot),
+                {"note": cmd.note, "load_kg": self.cmp.load_kg, "model_hash": self.robot.model_hash},
+                cmd.decimation,
+            )
+            self._record_tick = 0
+            self.event("recording", f"recording {self._recorder.run_id}")
+        elif isinstance(cmd, StopRecording):
+            if self._recorder is not None:
+                meta = self._recorder.stop()
+                self.event("recording", f"stopped {meta['run_id']} with {meta['rows']} rows")
+                self._recorder = None
+
+    def _reset(self) -> None:
+        self._handles.clear()
+        self._scripted = None
+        self._safety_stop = False
+        self._traj_t = 0.0
+        self._meas = self.plant.reset(self.reference.q_d[0])
+        self.controller.reset()
+
+    def _apply_forces(self) -> None:
+        t = self.plant.t_s
+        for arm in ARMS:
+            total = np.zeros(3)
+            for (_, a), f in self._handles.items():
+                if a == arm:
+                    total += f
+            if self._scripted is not None and self._scripted[0].arm == arm:
+                push, start = self._scripted
+                total += push.unit() * push.magnitude_n(t - start)
+            self.plant.set_push(arm, clamp_force(total, MAX_PUSH_N))
+        if self._scripted is not None:
+            push, start = self._scripted
+            if t - start > push.start_s + push.duration_s:
+                self._scripted = None
+
+    # -- outputs -----------------------------------------------------------------------------------
+    def _record(self, terms: Any) -> None:
+        rec = self._recorder
+        if rec is None:
+            return
+        self._record_tick += 1
+        if (self._record_tick - 1) % rec.decimation:
+            return
+        sw = self.controller.config.switches
+        row = np.concatenate(
+            (
+                [self.plant.t_s, self._traj_t],
+                self._meas.q,
+                terms.q_d,
+                terms.tau_rec,
+                terms.tau_biman,
+                terms.tau_vft,
+                terms.tau_ff,
+                terms.tau_u,
+                self._meas.tau_measured,
+                self.plant.push_force_n("left"),
+                self.plant.push_force_n("right"),
+                terms.wrench_est[0, :3],
+                terms.wrench_est[1, :3],
+                terms.e_task,
+                [float(sw.tau_rec), float(sw.tau_biman), float(sw.tau_vft)],
+            )
+        )
+        rec.append(row)
+
+    def _publish(self, force: bool) -> None:
+        if self._tick % HISTORY_EVERY_TICKS == 0 and self._last_terms is not None:
+            t = self._last_terms
+            j = self.history_joint
+            with self._lock:
+                h = self._history
+                h["t_s"].append(self.plant.t_s)
+                h["e_abs_m"].append(float(np.linalg.norm(t.e_task[0:3])))
+                h["e_rel_m"].append(float(np.linalg.norm(t.e_task[6:9])))
+                h["applied_n"].append([float(np.linalg.norm(self.plant.push_force_n(a))) for a in ARMS])
+                h["estimated_n"].append([float(np.linalg.norm(t.wrench_est[i, :3])) for i in range(2)])
+                h["terms_joint"].append([float(t.tau_rec[j]), float(t.tau_biman[j]), float(t.tau_vft[j])])
+        if force or self._tick % SNAPSHOT_EVERY_TICKS == 0:
+            self._snapshot = self._make_snapshot(self._last_terms)
+
+    def _make_snapshot(self, terms: Any) -> Snapshot:
+        d = self.plant.data
+        n_q = self.robot.n_q
+        zeros = np.zeros(n_q)
+        tcp = np.array([d.site_xpos[self.robot.tcp_site_id[a]] for a in ARMS])
+        tcp_R = [d.site_xmat[self.robot.tcp_site_id[a]].reshape(3, 3) for a in ARMS]
+        from app.kinematics import TcpState
+
+        pose = task_pose(TcpState(tcp[0], tcp_R[0], np.zeros((6, 1))), TcpState(tcp[1], tcp_R[1], np.zeros((6, 1))))
+        k = self.reference.row(self._traj_t)
+        e = terms.e_task if terms is not None else np.zeros(12)
+        return Snapshot(
+            tick=self._tick,
+            sim_t_s=self.plant.t_s,
+            traj_t_s=self._traj_t,
+            paused=self._paused,
+            playing=self._playing,
+            safety_stop=self._safety_stop,
+            switches=self.controller.config.switches,
+            gains=self.controller.config.gains,
+            body_pos=d.xpos.copy(),
+            body_quat=d.xquat.copy(),
+            tcp_m=tcp,
+            applied_n=np.array([self.plant.push_force_n(a) for a in ARMS]),
+            estimated_n=terms.wrench_est[:, :3].copy() if terms is not None else np.zeros((2, 3)),
+            abs_pose=(pose.p_abs, pose.R_abs),
+            abs_pose_d=(self.reference.p_absd[k].copy(), self.reference.R_absd[k].copy()),
+            e_abs_m=float(np.linalg.norm(e[0:3])),
+            e_rel_m=float(np.linalg.norm(e[6:9])),
+            e_rel_rot_rad=float(np.linalg.norm(e[9:12])),
+            terms={
+                name: (getattr(terms, name).copy() if terms is not None else zeros)
+                for name in ("tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u")
+            }
+            | {"tau_measured": self._meas.tau_measured.copy()},
+            q=self._meas.q.copy(),
+            q_d=terms.q_d.copy() if terms is not None else self.reference.q_d[0].copy(),
+            recording=self._recorder.run_id if self._recorder is not None else None,
+        )
+
+    def metrics(self) -> dict[str, Any]:
+        s = self._snapshot
+        return {
+            "sim_t_s": s.sim_t_s,
+            "traj_t_s": s.traj_t_s,
+            "e_abs_m": s.e_abs_m,
+            "e_rel_m": s.e_rel_m,
+            "e_rel_rot_rad": s.e_rel_rot_rad,
+            "applied_n": [float(np.linalg.norm(f)) for f in s.applied_n],
+            "estimated_n": [float(np.linalg.norm(f)) for f in s.estimated_n],
+            "safety_stop": s.safety_stop,
+            "paused": s.paused,
+            "playing": s.playing,
+            "recording": s.recording,
+            "loop": self.stats.summary(),
+        }

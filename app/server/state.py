@@ -1,0 +1,37 @@
+"""What the web layer shares: the live session (once the CMP is ready) and the server's status."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from app.server.runlog import RunStore
+from app.server.session import LiveSession
+
+Status = Literal["starting", "learning", "running", "error"]
+
+
+@dataclass
+class ServerState:
+    """Mutable status of one server process, read by the API and the scene.
+
+    Attributes:
+        data_dir: the data folder (CMPs, runs/).
+        runs: the run-log store under data_dir/runs.
+        viser_port: the port the 3D scene really listens on (None until it started).
+        session: the live session, None while the CMP is being learned.
+        status: starting -> learning -> running, or error.
+        learning_progress: 0..1 while learning.
+        error: what went wrong, when status is error.
+    """
+
+    data_dir: Path
+    runs: RunStore
+    viser_port: int | None = None
+    session: LiveSession | None = None
+    status: Status = "starting"
+    learning_progress: float = 0.0
+    error: str | None = None
+    scene_clients: int = 0
+    extra: dict[str, str] = field(default_factory=dict)
