@@ -185,8 +185,8 @@ def expected_load_torque(
 
 def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
     """Clamp to the torque limits; also say whether any joint was clamped."""
-    clamped = np.clip(tau, -tau_max, tau_max)
-    return clamped, bool(np.any(clamped != tau))
+    clamped = np.minimum(np.maximum(tau, -tau_max), tau_max)
+    return clamped, bool((clamped != tau).any())
 
 
 # -- the reference built from a CMP ---------------------------------------------------------------

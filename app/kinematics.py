@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dgesv
 
 from app.errors import InputError
 from app.robot import ARMS, Robot
@@ -122,6 +123,10 @@ def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     return J
 
 
+#: Flat indices of (2,1), (0,2), (1,0) in a 3x3 matrix: vee of a skew-symmetric matrix.
+_VEE_FLAT = np.array([7, 2, 3])
+
+
 def cross3(a: Vec, b: Vec) -> Vec:
     """a x b for 3-vectors (numpy's cross costs tens of microseconds per call; this is the 1 kHz path)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
@@ -139,7 +144,7 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
     Computed as vee(M - M^T) / 2 with M = R_d R^T, since sum_i r_i x d_i = vee(sum_i d_i r_i^T - r_i d_i^T).
     """
     M = R_d @ R.T
-    return 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    return 0.5 * (M - M.T).ravel().take(_VEE_FLAT)
 
 
 def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
@@ -184,11 +189,8 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = 0.02) -> Vec:
         x (n,).
     """
     if J.shape[0] == J.shape[1]:
-        try:
-            x = np.linalg.solve(J, b)
-        except np.linalg.LinAlgError:
-            x = None
-        if x is not None and np.all(np.isfinite(x)) and sigma_min * float(x @ x) ** 0.5 <= float(b @ b) ** 0.5:
+        _, _, x, info = dgesv(J, b)  # LAPACK directly: a fraction of np.linalg.solve's overhead
+        if info == 0 and sigma_min * sigma_min * float(x @ x) <= float(b @ b):  # NaN fails this test too
             return x
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     s_last = s[-1]
