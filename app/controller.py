@@ -31,6 +31,8 @@ from app.kinematics import ArmKinematics, TaskTarget, cross3, damped_pinv_solve,
 from app.robot import ARMS, Robot
 
 ExpectedTorque = Literal["posture", "recorded"]
+VftTranslation = Literal["force", "displacement"]
+VFT_TRANSLATIONS: tuple[str, ...] = ("force", "displacement")
 #: Cut-off of the joint acceleration estimate used in the expected torque [Hz].
 ACCEL_CUTOFF_HZ = 20.0
 
@@ -126,15 +128,25 @@ class ControllerConfig:
         switches: which feed-forward terms are on.
         expected_torque: "recorded" uses f_dyn + tau_rec as the expected torque (the paper); "posture"
             re-expresses the learned load torque at the actual posture (see expected_load_torque).
+        vft_translation: "force" copies the estimated wrench (the paper, eq. vft_final);
+            "displacement" copies the quasi-static TCP displacement instead (see
+            displacement_translation): the paper's proposed fix for the arms' different postures.
+        K_s1: gain of the null-space posture torque of the redundant (7-joint) controller
+            (eq. torque_ctrler2) [-]; unused for 6-joint arms.
     """
 
     gains: Gains = field(default_factory=Gains)
     switches: Switches = VARIANTS["entire"]
     expected_torque: ExpectedTorque = "posture"
+    vft_translation: VftTranslation = "force"
+    K_s1: float = 1.0
 
     def __post_init__(self) -> None:
         if self.expected_torque not in ("posture", "recorded"):
             raise UnknownNameError("expected_torque", self.expected_torque, ("posture", "recorded"))
+        if self.vft_translation not in VFT_TRANSLATIONS:
+            raise UnknownNameError("vft_translation", self.vft_translation, VFT_TRANSLATIONS)
+        _check_gain("K_s1", self.K_s1, 10.0)
 
     def with_variant(self, variant: str) -> ControllerConfig:
         return replace(self, switches=variant_switches(variant))
@@ -165,6 +177,26 @@ def external_wrench(J_i: np.ndarray, dtau_i: np.ndarray) -> np.ndarray:
 def virtual_force_translation(J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray, f_2: np.ndarray) -> np.ndarray:
     """Eq. vft_final with our sensor sign: [J_1^T f_2; J_2^T f_1] [Nm]."""
     return np.concatenate((J_1.T @ f_2, J_2.T @ f_1))
+
+
+def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.ndarray) -> np.ndarray:
+    """The posture-compensated translation: the torque that displaces the other TCP as this one was.
+
+    Under a joint stiffness K_q the estimated force f (3,) on one arm displaces its TCP quasi-statically
+    by dx = J_p K_q^-1 J_p^T f (J_p the position rows); the other arm reaches the same dx with the
+    smallest joint deflection dq = J_p,to^+ dx, which takes K_q dq. With one K_q for every joint the
+    stiffness cancels: tau = J_p,to^+ J_p,from J_p,from^T f [Nm]. Only the force is translated: the
+    moment estimate would enter with the rotational rows' gain (several times one) and, in a probe,
+    made the two-arm loop unstable.
+    """
+    J_p_from, J_p_to = J_from[:3], J_to[:3]
+    return damped_pinv_solve(J_p_to, J_p_from @ (J_p_from.T @ f_from))
+
+
+def nullspace_posture_torque(J: np.ndarray, K_s1: float, K_q: float, q_demo: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Eq. torque_ctrler2's second term: (I - (J^+)^T J^T) K_s1 K_q (q_demo - q) [Nm], J (12, n_q)."""
+    tau0 = K_s1 * K_q * (q_demo - q)
+    return tau0 - J.T @ damped_pinv_solve(J.T, tau0)
 
 
 def expected_load_torque(
@@ -359,9 +391,17 @@ class Controller:
             tau_expected += ref.tau_rec[k]
         dtau = tau_expected - tau_measured
         wrench = np.stack([external_wrench(tcp.J, dtau[sl]) for tcp, sl in zip(tcps, self._slices, strict=True)])
-        tau_vft = (
-            virtual_force_translation(tcps[0].J, tcps[1].J, wrench[0], wrench[1]) if sw.tau_vft else np.zeros(robot.n_q)
-        )
+        if not sw.tau_vft:
+            tau_vft = np.zeros(robot.n_q)
+        elif self.config.vft_translation == "force":
+            tau_vft = virtual_force_translation(tcps[0].J, tcps[1].J, wrench[0], wrench[1])
+        else:
+            J_1, J_2 = tcps[0].J, tcps[1].J
+            tau_vft = np.concatenate(
+                (displacement_translation(J_2, J_1, wrench[1, :3]), displacement_translation(J_1, J_2, wrench[0, :3]))
+            )
+        if sw.tau_biman and robot.config.redundant:
+            tau_biman = tau_biman + nullspace_posture_torque(J, self.config.K_s1, self._K_q, q_d, q)
         tau_ff = tau_rec + tau_biman + tau_vft
         tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, robot.tau_max_nm)
         return ControlTerms(

@@ -85,3 +85,26 @@ def test_the_reexpressed_load_torque_matches_the_plant_gravity_at_another_postur
         assert force_err_rec > 10 * force_err_re, (arm, force_err_rec)  # the recorded torque is far off
         # the force part is exact: the estimated load weight is the payload's
         assert np.linalg.norm(ref.wrench_d[k, i, :3]) == pytest.approx(2.5 * 9.81, rel=0.01)
+
+
+def test_displacement_translation_reproduces_the_quasi_static_tcp_displacement(robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    from app.controller import displacement_translation
+
+    kin = ArmKinematics(robot)
+    K_q = 25.0
+    for _ in range(5):
+        q = robot.q_home + rng.uniform(-0.2, 0.2, robot.n_q)
+        tcp_1, tcp_2 = kin.tcp_states(q)
+        force = rng.normal(size=3) * 10.0
+        dx_1 = tcp_1.J[:3] @ (tcp_1.J[:3].T @ force) / K_q  # arm 1 under the force, joint stiffness K_q
+        tau_2 = displacement_translation(tcp_1.J, tcp_2.J, force)
+        dx_2 = tcp_2.J[:3] @ (tau_2 / K_q)  # arm 2 under the translated torque
+        np.testing.assert_allclose(dx_2, dx_1, atol=1e-9)
+        # the smallest joint deflection that does it: orthogonal to the null space of the position rows
+        null = np.linalg.svd(tcp_2.J[:3])[2][3:]
+        np.testing.assert_allclose(null @ tau_2, 0.0, atol=1e-9)
+
+
+def test_unknown_translation_is_refused() -> None:
+    with pytest.raises(UnknownNameError, match="displacement"):
+        ControllerConfig(vft_translation="copy")  # type: ignore[arg-type]
