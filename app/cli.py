@@ -67,6 +67,32 @@ def add_push_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--push-duration", type=positive_float, default=4.0, help="length of the push [s] (default 4)")
     p.add_argument("--load", type=nonnegative_float, default=2.5, help="load per arm [kg] (default 2.5)")
     p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--redundant", action="store_true", help="7-joint arms with the null-space posture task")
+    p.add_argument(
+        "--vft-translation",
+        choices=("force", "displacement"),
+        default=None,
+        help="copy the estimated force (the paper) or the TCP displacement (posture-compensated)",
+    )
+    p.add_argument("--k-rel-rot", type=nonnegative_float, default=None, help="relative orientation gain [Nm/rad]")
+
+
+def controller_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser):  # type: ignore[no-untyped-def]
+    """The controller configuration the flags ask for (defaults where they are silent)."""
+    from dataclasses import replace
+
+    from app.controller import ControllerConfig
+
+    config = ControllerConfig()
+    if args.vft_translation is not None:
+        config = replace(config, vft_translation=args.vft_translation)
+    if args.k_rel_rot is not None:
+        if args.k_rel_rot > 500.0:
+            parser.error("--k-rel-rot must be at most 500 Nm/rad")
+        # critical-ish damping for the wrist's inertia, scaled with the stiffness
+        gains = replace(config.gains, K_rel_rot_nm_per_rad=args.k_rel_rot, D_rel_rot_nms_per_rad=0.04 * args.k_rel_rot)
+        config = replace(config, gains=gains)
+    return config
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -85,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("table", help="reproduce Table I and the paper's figures")
     p.add_argument("--out", default="out", help="output folder (default ./out)")
+    p.add_argument("--grid", action="store_true", help="also compare the two force translations on a grid of pushes")
     add_push_arguments(p)
 
     p = sub.add_parser("bench", help="timings: bare mj_step, control tick, real-time factor")
@@ -156,11 +183,14 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     from app.learning import load_or_learn
 
     push = push_from_args(args)
-    robot, cmp, _ = load_or_learn(args.load, folder=args.data)
+    config = controller_config_from_args(args, parser)
+    if args.load > 10.0:
+        parser.error(f"--load {args.load} is beyond 10 kg")
+    robot, cmp, _ = load_or_learn(args.load, args.redundant, folder=args.data)
     if push is not None and push.start_s > cmp.duration_s:
         parser.error(f"--push-start {push.start_s} is after the end of the task ({cmp.duration_s:.1f} s)")
-    result, _, _ = run_experiment(robot, cmp, args.variant, push)
-    result["load_kg"] = args.load
+    result, _, _ = run_experiment(robot, cmp, args.variant, push, config)
+    result.update(load_kg=args.load, redundant=args.redundant, vft_translation=config.vft_translation)
     print_result(result, args.json)
     return 0
 
@@ -171,7 +201,12 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     push = push_from_args(args)
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
-    paths = write_table(args.out, push, args.load, args.data)
+    config = controller_config_from_args(args, parser)
+    paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
+    if args.grid:
+        from app.grid import run_grid
+
+        paths += run_grid(args.out, args.load, args.data)
     for p in paths:
         print(p)
     return 0

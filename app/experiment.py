@@ -157,10 +157,14 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
     displacement per newton; rel_rejection_m_per_n: the relative error per newton;
     other_arm_along_push_m: how far the *other* TCP moved along the push direction (vs the free run).
     """
+    def free_max(rows: slice) -> float | None:
+        return float(np.linalg.norm(free.e_task[:, rows], axis=1).max()) if len(free.t_s) else None
+
     out: dict[str, Any] = {
         "variant": pushed.variant,
-        "tracking_abs_max_m": float(np.linalg.norm(free.e_task[:, 0:3], axis=1).max()) if len(free.t_s) else None,
-        "tracking_rel_max_m": float(np.linalg.norm(free.e_task[:, 6:9], axis=1).max()) if len(free.t_s) else None,
+        "tracking_abs_max_m": free_max(slice(0, 3)),
+        "tracking_rel_max_m": free_max(slice(6, 9)),
+        "tracking_rel_rot_max_rad": free_max(slice(9, 12)),
         "diverged": pushed.diverged or free.diverged,
         "saturated_ticks": int(pushed.saturated_ticks),
     }
@@ -182,10 +186,13 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
     pushed_shift = pushed.tcp_m[k, i] - free.tcp_m[kf, i]
     abs_err = float(np.linalg.norm(pushed.e_task[k, 0:3]))
     rel_err = float(np.linalg.norm(pushed.e_task[k, 6:9]))
+    rel_rot_err = float(np.linalg.norm(pushed.e_task[k, 9:12]))
     estimated = pushed.wrench_est[k, i, :3]
     out.update(
         abs_error_m=abs_err,
         rel_error_m=rel_err,
+        rel_rot_error_rad=rel_rot_err,
+        posture_dev_rad=float(np.linalg.norm(pushed.q[k] - pushed.q_d[k])),
         perturbation_n=float(np.linalg.norm(estimated)),
         applied_n=float(applied[k]),
         estimate_error_n=float(np.linalg.norm(estimated - pushed.push_n[k, i])),

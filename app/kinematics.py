@@ -254,6 +254,11 @@ def check_finite(name: str, value: Vec, shape: tuple[int, ...]) -> Vec:
     return arr
 
 
+def nullspace_step(J: Mat, qd_0: Vec) -> Vec:
+    """The secondary task of eq. kinematics2: (I - J^+ J) qd_0, the part of qd_0 that leaves the task still."""
+    return qd_0 - np.linalg.pinv(J) @ (J @ qd_0)
+
+
 #: Reach of one LWR-4 from the shoulder (joint 2) to the flange [m]: 0.40 + 0.39 + 0.078.
 REACH_FROM_SHOULDER_M = 0.868
 SHOULDER_HEIGHT_M = 0.3105
@@ -274,6 +279,8 @@ def solve_ik_trajectory(
     tol: float = 1e-5,
     max_error: float = 1e-3,
     max_corrections: int = 20,
+    q_posture: np.ndarray | None = None,
+    K_s_per_s: float = 5.0,
 ) -> np.ndarray:
     """Joint references for a task-space trajectory by integrating eq. kinematics.
 
@@ -291,6 +298,9 @@ def solve_ik_trajectory(
         tol: residual norm of e (12,) to reach at each sample [m, rad].
         max_error: residual above which the sample is declared unreachable.
         max_corrections: error corrections per sample.
+        q_posture: for redundant arms, the demonstrated posture q_demo (n_q,) kept by the secondary
+            task of eq. kinematics2, (I - J^+ J) K_s (q_demo - q); None: no secondary task.
+        K_s_per_s: gain K_s of the secondary task [1/s].
 
     Returns:
         q (N, n_q) joint references [rad].
@@ -316,10 +326,13 @@ def solve_ik_trajectory(
                     f"{dist:.3f} m from the shoulder, beyond the LWR-4's reach of {REACH_FROM_SHOULDER_M} m"
                 )
     out = np.empty((len(targets), robot.n_q))
+    posture = None if q_posture is None else robot.check_q(q_posture, "q_posture")
     for k, target in enumerate(targets):
         if k > 0:
             pose, J, _ = kin.task(q, check=False)
             qd = ik_step(J, desired_task_velocity(pose, target), task_error(pose, target), K_per_s)
+            if posture is not None:
+                qd = qd + nullspace_step(J, K_s_per_s * (posture - q))
             q = q + dt_s * qd
         err = np.inf
         for _ in range(max_corrections):

@@ -100,7 +100,11 @@ def demonstrate(robot: Robot, config: LearnConfig) -> tuple[np.ndarray, np.ndarr
     kin = ArmKinematics(robot)
     home, _, _ = kin.task(robot.q_home)
     t = np.arange(0.0, config.task.duration_s + 0.5 * config.ik_dt_s, config.ik_dt_s)
-    q = solve_ik_trajectory(kin, robot.q_home, task_targets(config.task, home, t), config.ik_dt_s)
+    # with 7 joints per arm the task leaves a null space: keep the demonstrated (home) posture in it
+    posture = robot.q_home if robot.config.redundant else None
+    q = solve_ik_trajectory(
+        kin, robot.q_home, task_targets(config.task, home, t), config.ik_dt_s, q_posture=posture
+    )
     return t, q
 
 

@@ -136,14 +136,19 @@ def write_figures(out: Path, episodes: dict[str, Episode], free: dict[str, Episo
 
 
 def write_table(
-    out_dir: str | os.PathLike[str], push: PushProfile, load_kg: float = 2.5, data: str | None = None
+    out_dir: str | os.PathLike[str],
+    push: PushProfile,
+    load_kg: float = 2.5,
+    data: str | None = None,
+    config: ControllerConfig | None = None,
+    redundant: bool = False,
 ) -> list[Path]:
     """Run all variants with the push, write Table I (Markdown, CSV) and the figures; return the paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    robot, cmp, _ = load_or_learn(load_kg, folder=data)
+    robot, cmp, _ = load_or_learn(load_kg, redundant, folder=data)
     reference = reference_from_cmp(robot, cmp)
-    config = ControllerConfig()
+    config = config or ControllerConfig()
     results: dict[str, dict[str, Any]] = {}
     pushed: dict[str, Episode] = {}
     free: dict[str, Episode] = {}

@@ -46,6 +46,13 @@ class SetGains:
 
 
 @dataclass(frozen=True)
+class SetTranslation:
+    """Which force translation tau_vft uses: "force" (the paper) or "displacement"."""
+
+    vft_translation: str
+
+
+@dataclass(frozen=True)
 class SetHandleForce:
     """A force from a drag handle [N, world]; None releases it. Clamped to MAX_HANDLE_FORCE_N."""
 
@@ -95,6 +102,7 @@ class StopRecording:
 Command = (
     SetSwitches
     | SetGains
+    | SetTranslation
     | SetHandleForce
     | ReleaseClient
     | ScriptedPush
@@ -344,6 +352,9 @@ class LiveSession:
             self.controller.set_config(replace(self.controller.config, switches=cmd.switches))
         elif isinstance(cmd, SetGains):
             self.controller.set_config(replace(self.controller.config, gains=cmd.gains))
+        elif isinstance(cmd, SetTranslation):
+            config = replace(self.controller.config, vft_translation=cmd.vft_translation)
+            self.controller.set_config(config)  # ControllerConfig refuses an unknown name
         elif isinstance(cmd, SetHandleForce):
             arm = check_arm(cmd.arm)
             if cmd.force_n is None:
@@ -373,11 +384,10 @@ class LiveSession:
             )
             self._record_tick = 0
             self.event("recording", f"recording {self._recorder.run_id}")
-        elif isinstance(cmd, StopRecording):
-            if self._recorder is not None:
-                meta = self._recorder.stop()
-                self.event("recording", f"stopped {meta['run_id']} with {meta['rows']} rows")
-                self._recorder = None
+        elif isinstance(cmd, StopRecording) and self._recorder is not None:
+            meta = self._recorder.stop()
+            self.event("recording", f"stopped {meta['run_id']} with {meta['rows']} rows")
+            self._recorder = None
 
     def _reset(self) -> None:
         self._handles.clear()
