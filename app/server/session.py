@@ -149,6 +149,7 @@ class Snapshot(NamedTuple):
     q: np.ndarray
     q_d: np.ndarray
     recording: str | None
+    vft_translation: str = "force"
 
 
 @dataclass
@@ -496,6 +497,7 @@ class LiveSession:
             q=self._meas.q.copy(),
             q_d=terms.q_d.copy() if terms is not None else self.reference.q_d[0].copy(),
             recording=self._recorder.run_id if self._recorder is not None else None,
+            vft_translation=self.controller.config.vft_translation,
         )
 
     def metrics(self) -> dict[str, Any]:
