@@ -179,6 +179,11 @@ def virtual_force_translation(J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray,
     return np.concatenate((J_1.T @ f_2, J_2.T @ f_1))
 
 
+#: Bounds of the posture-compensated translation (see displacement_translation).
+DISPLACEMENT_SIGMA_MIN_M = 0.1
+DISPLACEMENT_GAIN_MAX = 2.0
+
+
 def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.ndarray) -> np.ndarray:
     """The posture-compensated translation: the torque that displaces the other TCP as this one was.
 
@@ -187,10 +192,16 @@ def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.nd
     smallest joint deflection dq = J_p,to^+ dx, which takes K_q dq. With one K_q for every joint the
     stiffness cancels: tau = J_p,to^+ J_p,from J_p,from^T f [Nm]. Only the force is translated: the
     moment estimate would enter with the rotational rows' gain (several times one) and, in a probe,
-    made the two-arm loop unstable.
+    made the two-arm loop unstable. Two bounds keep the loop gain finite where the other arm is stiff or
+    near a singularity (a 128-push grid diverged in 4 pushes of 25 N without them): the pseudo-inverse
+    is damped below DISPLACEMENT_SIGMA_MIN_M, and the torque is at most DISPLACEMENT_GAIN_MAX times the
+    paper's force-copy torque J_p,to^T f in norm.
     """
     J_p_from, J_p_to = J_from[:3], J_to[:3]
-    return damped_pinv_solve(J_p_to, J_p_from @ (J_p_from.T @ f_from))
+    tau = damped_pinv_solve(J_p_to, J_p_from @ (J_p_from.T @ f_from), DISPLACEMENT_SIGMA_MIN_M)
+    cap = DISPLACEMENT_GAIN_MAX * float(np.linalg.norm(J_p_to.T @ f_from))
+    norm = float(np.linalg.norm(tau))
+    return tau * (cap / norm) if norm > cap else tau
 
 
 def nullspace_posture_torque(J: np.ndarray, K_s1: float, K_q: float, q_demo: np.ndarray, q: np.ndarray) -> np.ndarray:
