@@ -18,7 +18,15 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from app.cmp import CMP
-from app.controller import Controller, ControllerConfig, Gains, Reference, Switches, safety_torque
+from app.controller import (
+    Controller,
+    ControllerConfig,
+    Gains,
+    Reference,
+    Switches,
+    VftTranslation,
+    safety_torque,
+)
 from app.errors import DivergenceError, InputError
 from app.experiment import PushProfile, reference_from_cmp
 from app.kinematics import task_pose
@@ -49,7 +57,7 @@ class SetGains:
 class SetTranslation:
     """Which force translation tau_vft uses: "force" (the paper) or "displacement"."""
 
-    vft_translation: str
+    vft_translation: VftTranslation
 
 
 @dataclass(frozen=True)

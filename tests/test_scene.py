@@ -1,0 +1,289 @@
+"""The viser scene: drag handles push the right arm with k (handle - tcp), ports, the build, the GUI.
+
+The session is a real LiveSession driven by calling ``tick()`` here (no loop thread), so every force
+and gain can be checked exactly one tick after the scene sent it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import socket
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cmp import CMP
+from app.controller import Reference
+from app.errors import InputError
+from app.experiment import reference_from_cmp
+from app.learning import load_or_learn
+from app.robot import Robot
+from app.server.runlog import RunStore
+from app.server.scene import (
+    HANDLE_STIFFNESS_N_PER_M,
+    USER_EDIT_HOLD_S,
+    SceneServer,
+    client_name,
+    force_arrow_points,
+    handle_spring_force,
+)
+from app.server.session import (
+    MAX_HANDLE_FORCE_N,
+    SNAPSHOT_EVERY_TICKS,
+    Command,
+    LiveSession,
+    SetGains,
+    SetHandleForce,
+    SetSwitches,
+)
+from app.server.state import ServerState
+
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+
+
+@pytest.fixture(scope="module")
+def robot_cmp_ref(tmp_path_factory: pytest.TempPathFactory) -> tuple[Robot, CMP, Reference]:
+    """The stored CMP (copied, so a stale file is relearned in a temporary folder, not in data/)."""
+    folder = tmp_path_factory.mktemp("cmp")
+    for path in DATA_DIR.glob("cmp_*.npz"):
+        shutil.copy(path, folder / path.name)
+    robot, cmp, _ = load_or_learn(folder=folder)
+    return robot, cmp, reference_from_cmp(robot, cmp)
+
+
+@pytest.fixture()
+def session(robot_cmp_ref: tuple[Robot, CMP, Reference], tmp_path: Path) -> Iterator[LiveSession]:
+    """A fresh session per test (the reference, the slow part, is shared)."""
+    robot, cmp, reference = robot_cmp_ref
+    s = LiveSession(robot, cmp, RunStore(tmp_path / "runs"), reference=reference)
+    yield s
+    s.stop()
+
+
+@pytest.fixture()
+def state(session: LiveSession, tmp_path: Path) -> ServerState:
+    return ServerState(data_dir=tmp_path, runs=session.runs, session=session, status="running")
+
+
+@pytest.fixture()
+def sent(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> list[Command]:
+    """Every command submitted to the session (they still reach it)."""
+    log: list[Command] = []
+    original = session.submit
+
+    def record(command: Command) -> None:
+        log.append(command)
+        original(command)
+
+    monkeypatch.setattr(session, "submit", record)
+    return log
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def handle_commands(log: list[Command]) -> list[SetHandleForce]:
+    return [c for c in log if isinstance(c, SetHandleForce)]
+
+
+# -- the pure spring -------------------------------------------------------------------------------
+def test_handle_spring_force_is_k_times_offset() -> None:
+    f = handle_spring_force(np.array([0.6, 0.1, 0.4]), np.array([0.5, 0.2, 0.4]), 200.0)
+    np.testing.assert_allclose(f, [20.0, -20.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(handle_spring_force(np.ones(3), np.ones(3), 200.0), np.zeros(3))
+    with pytest.raises(InputError):
+        handle_spring_force(np.array([np.nan, 0.0, 0.0]), np.zeros(3), 200.0)
+    with pytest.raises(InputError):
+        handle_spring_force(np.zeros(3), np.zeros(3), -1.0)
+    with pytest.raises(InputError):
+        handle_spring_force(np.zeros(2), np.zeros(3), 1.0)
+
+
+def test_force_arrows_are_scaled_and_the_offset_one_is_beside_it() -> None:
+    tcp, f = np.array([0.5, -0.2, 0.35]), np.array([30.0, 0.0, 40.0])
+    pts = force_arrow_points(tcp, f, 0.01)
+    assert pts.shape == (1, 2, 3)
+    np.testing.assert_allclose(pts[0, 0], tcp, atol=1e-6)
+    np.testing.assert_allclose(pts[0, 1] - pts[0, 0], [0.3, 0.0, 0.4], atol=1e-6)  # 0.01 m/N
+    side = force_arrow_points(tcp, f, 0.01, side_offset_m=0.03)
+    shift = side[0, 0] - tcp
+    assert abs(np.linalg.norm(shift) - 0.03) < 1e-6 and abs(shift @ f) < 1e-5
+    np.testing.assert_allclose(side[0, 1] - side[0, 0], pts[0, 1] - pts[0, 0], atol=1e-6)
+
+
+# -- the drag path (callbacks invoked as viser's would, no server needed) --------------------------
+def test_drag_pushes_that_arm_with_the_spring_force_and_release_removes_it(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    tcp = session.snapshot().tcp_m[1].copy()
+    handle = tcp + np.array([0.05, -0.02, 0.03])
+    expected = HANDLE_STIFFNESS_N_PER_M * (handle - tcp)
+
+    scene._on_handle_update(7, "right", handle)
+
+    (cmd,) = handle_commands(sent)
+    assert (cmd.client, cmd.arm) == (client_name(7), "right") == ("viser-7", "right")
+    assert cmd.force_n is not None
+    np.testing.assert_allclose(cmd.force_n, expected, atol=1e-9)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("right"), expected, atol=1e-9)
+    np.testing.assert_allclose(session.plant.push_force_n("left"), np.zeros(3))
+
+    scene._on_handle_release(7, "right")
+    assert handle_commands(sent)[-1] == SetHandleForce("viser-7", "right", None)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("right"), np.zeros(3))
+
+
+def test_far_drag_is_clamped_by_the_session(session: LiveSession, state: ServerState, sent: list[Command]) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    tcp = session.snapshot().tcp_m[0].copy()
+    scene._on_handle_update(1, "left", tcp + np.array([1.0, 0.0, 0.0]))  # 200 N asked
+    (cmd,) = handle_commands(sent)
+    assert cmd.force_n is not None
+    np.testing.assert_allclose(cmd.force_n, [HANDLE_STIFFNESS_N_PER_M, 0.0, 0.0], atol=1e-9)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("left"), [MAX_HANDLE_FORCE_N, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(session.plant.push_force_n("right"), np.zeros(3))
+
+
+def test_disconnect_releases_only_that_client(session: LiveSession, state: ServerState) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    tcp = session.snapshot().tcp_m.copy()
+    up = np.array([0.0, 0.0, 0.05])  # 10 N each at k = 200 N/m
+    scene._on_handle_update(3, "left", tcp[0] + up)
+    scene._on_handle_update(3, "right", tcp[1] + up)
+    scene._on_handle_update(4, "left", tcp[0] + up)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("left"), [0.0, 0.0, 20.0], atol=1e-9)
+    np.testing.assert_allclose(session.plant.push_force_n("right"), [0.0, 0.0, 10.0], atol=1e-9)
+
+    scene._on_client_disconnect(3)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("left"), [0.0, 0.0, 10.0], atol=1e-9)
+    np.testing.assert_allclose(session.plant.push_force_n("right"), np.zeros(3))
+    scene._on_client_disconnect(4)
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("left"), np.zeros(3))
+
+
+def test_held_handle_is_re_evaluated_against_the_moving_tcp(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    handle = session.snapshot().tcp_m[1] + np.array([0.0, 0.1, 0.0])
+    scene._on_handle_update(5, "right", handle)
+    for _ in range(20 * SNAPSHOT_EVERY_TICKS):  # the arm follows the pull
+        session.tick()
+    snap = session.snapshot()
+    scene._refresh_drags(snap)
+    cmd = handle_commands(sent)[-1]
+    assert cmd.force_n is not None
+    np.testing.assert_allclose(cmd.force_n, HANDLE_STIFFNESS_N_PER_M * (handle - snap.tcp_m[1]), atol=1e-9)
+    first = handle_commands(sent)[0].force_n
+    assert first is not None and not np.allclose(cmd.force_n, first, atol=1e-3)  # the TCP did move
+    scene._on_handle_release(5, "right")
+    scene._refresh_drags(snap)  # nothing is re-sent after the release
+    assert handle_commands(sent)[-1].force_n is None
+
+
+# -- the server ------------------------------------------------------------------------------------
+def test_start_on_a_busy_port_raises_a_clear_error(state: ServerState) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = int(busy.getsockname()[1])
+        scene = SceneServer(state, "127.0.0.1", port)
+        with pytest.raises(RuntimeError, match=f"port {port} is busy"):
+            scene.start()
+    assert state.viser_port is None
+
+
+def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
+    session: LiveSession, state: ServerState
+) -> None:
+    state.session, state.status = None, "learning"
+    port = free_port()
+    scene = SceneServer(state, "127.0.0.1", port)
+    try:
+        assert scene.start() == port
+        assert state.viser_port == port
+        time.sleep(0.1)
+        assert not scene.built and scene.body_frames == {}  # status only while learning
+
+        state.session, state.status = session, "running"
+        assert scene.wait_built(5.0)
+        model = session.robot.mj_model
+        with_geoms = {model.body(int(b)).name for b in model.geom_bodyid if b != 0}
+        assert with_geoms == set(scene.body_frames)
+        assert {"left/link4", "right/payload"} <= set(scene.body_frames)
+        for name, frame in scene.body_frames.items():
+            assert frame.name == f"/robot/{name}"
+
+        for _ in range(300):  # the update thread follows the snapshots
+            session.tick()
+        snap = session.snapshot()
+        b = model.body("left/link7").id
+        assert wait_until(lambda: np.allclose(scene.body_frames["left/link7"].position, snap.body_pos[b], atol=1e-6))
+    finally:
+        scene.stop()
+    assert state.viser_port is None
+
+
+def test_gui_callbacks_change_switches_and_gains_on_the_next_tick(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", free_port())
+    try:
+        scene.start()
+        before = session.controller.config
+        assert before.switches.tau_vft
+        scene.gui_switches["tau_vft"].value = False  # type: ignore[misc]  # fires the callback like a browser edit
+        scene.gui_gains["K_q_nm_per_rad"].value = 60.0  # type: ignore[misc]
+        assert session.controller.config.switches.tau_vft  # nothing changes before the tick
+        session.tick()
+        after = session.controller.config
+        assert after.switches == before.switches._replace(tau_vft=False)
+        assert after.gains.K_q_nm_per_rad == 60.0
+        assert after.gains.K_rel_pos_n_per_m == before.gains.K_rel_pos_n_per_m
+
+        # a change from elsewhere (the API) shows up in the GUI without the GUI sending it back
+        n_sent = sum(isinstance(c, SetGains | SetSwitches) for c in sent)
+        session.submit(SetGains(dataclasses.replace(after.gains, K_abs_pos_n_per_m=123.0)))
+        for _ in range(SNAPSHOT_EVERY_TICKS + 1):
+            session.tick()
+        slider = scene.gui_gains["K_abs_pos_n_per_m"]
+        assert wait_until(lambda: slider.value == 123.0, timeout_s=3 * USER_EDIT_HOLD_S + 2.0)
+        time.sleep(0.3)
+        assert sum(isinstance(c, SetGains | SetSwitches) for c in sent) == n_sent + 1  # only the API's
+        assert scene.gui_switches["tau_vft"].value is False
+    finally:
+        scene.stop()
+
+
+def test_joint_dropdown_sets_the_history_joint(session: LiveSession, state: ServerState) -> None:
+    scene = SceneServer(state, "127.0.0.1", free_port())
+    try:
+        scene.start()
+        name = session.robot.joint_names[3]
+        scene.gui_joint.value = name  # type: ignore[misc]
+        assert session.history_joint == 3
+    finally:
+        scene.stop()
