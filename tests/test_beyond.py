@@ -65,11 +65,24 @@ def test_redundant_arms_keep_the_table_one_claims(redundant) -> None:  # type: i
         assert abs(m[v]["perturbation_n"] - m[v]["applied_n"]) <= 0.1 * m[v]["applied_n"], v
 
 
+def null_space_deviation_rad(robot: Robot, q: np.ndarray, q_d: np.ndarray) -> float:
+    """|(I - J^+ J)(q - q_d)|: how far the arms drifted from the demonstrated posture without moving the task."""
+    from app.kinematics import ArmKinematics
+
+    _, J, _ = ArmKinematics(robot).task(q)
+    return float(np.linalg.norm((np.eye(robot.n_q) - np.linalg.pinv(J) @ J) @ (q - q_d)))
+
+
 def test_redundant_null_space_task_keeps_the_demonstrated_posture(redundant) -> None:  # type: ignore[no-untyped-def]
     robot, reference = redundant
     # the IK kept the demonstrated (home) posture in the null space: E1 stays near 0 along the task
     assert np.abs(reference.q_d[:, [2, 9]]).max() < 0.05
-    with_task, ep1 = pushed_metrics(robot, reference, ControllerConfig(K_s1=1.0), "entire")
-    without, ep0 = pushed_metrics(robot, reference, ControllerConfig(K_s1=0.0), "entire")
-    assert with_task["posture_dev_rad"] < 0.8 * without["posture_dev_rad"]
-    assert with_task["rel_error_m"] < 0.05
+    deviations = {}
+    for K_s1 in (0.0, 3.0):
+        m, episode = pushed_metrics(robot, reference, ControllerConfig(K_s1=K_s1), "entire")
+        k = int(np.argmax(np.linalg.norm(episode.push_n[:, 0], axis=1)))
+        deviations[K_s1] = null_space_deviation_rad(robot, episode.q[k], episode.q_d[k])
+        assert m["rel_error_m"] < 0.05
+        assert m["posture_dev_rad"] > 0.1  # the push deflects the arms a lot (in the task) ...
+    assert deviations[3.0] < 0.01  # ... but the posture in the null space stays within 10 mrad
+    assert deviations[3.0] < 0.8 * deviations[0.0]  # and the null-space torque is what tightens it
