@@ -117,6 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="timings: bare mj_step, control tick, real-time factor")
     p.add_argument("--json", action="store_true")
     p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
+    p.add_argument("--server", action="store_true", help="load-test a live server instead (loopback only)")
+    p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
+    p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
+    p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
 
     p = sub.add_parser("serve", help="the live demo")
     p.add_argument("--host", default="127.0.0.1")
@@ -215,6 +219,15 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
+    if args.server:
+        from app.loadtest import MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
+
+        if not 1 <= args.clients <= MAX_CLIENTS:
+            parser.error(f"--clients must be in [1, {MAX_CLIENTS}]")
+        if args.rate > MAX_RATE_HZ or not 5.0 <= args.seconds <= MAX_SECONDS:
+            parser.error(f"--rate must be at most {MAX_RATE_HZ:g} and --seconds in [5, {MAX_SECONDS:g}]")
+        print_result(run_server_bench(args.clients, args.rate, args.seconds), args.json)
+        return 0
     if not 100 <= args.ticks <= 1_000_000:
         parser.error("--ticks must be in [100, 1000000]")
     print_result(run_bench(args.ticks), args.json)

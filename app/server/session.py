@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -39,6 +40,7 @@ MAX_HANDLE_FORCE_N = 60.0
 SNAPSHOT_EVERY_TICKS = 16  # about 60 Hz
 HISTORY_EVERY_TICKS = 20  # 50 Hz
 HISTORY_SECONDS = 20.0
+GIL_SWITCH_INTERVAL_S = 0.0005
 MAX_LAG_S = 0.25  # beyond this the loop stops trying to catch up and re-anchors its clock
 
 
@@ -262,6 +264,9 @@ class LiveSession:
             return {k: list(v) for k, v in self._history.items()}
 
     def start(self) -> None:
+        """Start the loop thread. The interpreter's GIL switch interval is lowered to 0.5 ms (from 5 ms)
+        so the 1 kHz thread gets the interpreter back within its tick while the web threads are busy."""
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
@@ -319,6 +324,7 @@ class LiveSession:
         except DivergenceError as exc:
             self.event("divergence", f"{exc}; the simulation was reset")
             self._reset()
+            self._publish(force=True)
         self._tick += 1
 
     def _step_once(self) -> None:
