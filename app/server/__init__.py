@@ -15,11 +15,16 @@ import sys
 import threading
 from pathlib import Path
 from types import FrameType
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from app.errors import StorageError
 
+if TYPE_CHECKING:
+    from app.server.state import ServerState
+
 STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
+#: The load [kg] of the CMP the live session runs (the paper's task).
+LOAD_KG = 2.5
 #: Seconds uvicorn waits for open connections at shutdown.
 GRACEFUL_SHUTDOWN_S = 3
 
@@ -60,7 +65,7 @@ def url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
-def start_scene(state: Any, host: str, port: int) -> Scene | None:
+def start_scene(state: ServerState, host: str, port: int) -> Scene | None:
     """Start the 3D scene on host:port and record its port in state; None if there is no scene module.
 
     Raises:
@@ -76,7 +81,7 @@ def start_scene(state: Any, host: str, port: int) -> Scene | None:
     return scene
 
 
-def run_session(state: Any, folder: Path, lock: threading.Lock, stopping: threading.Event) -> None:
+def run_session(state: ServerState, folder: Path, lock: threading.Lock, stopping: threading.Event) -> None:
     """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
     from tqdm import tqdm
 
@@ -93,9 +98,9 @@ def run_session(state: Any, folder: Path, lock: threading.Lock, stopping: thread
 
     state.status = "learning"
     try:
-        if not (folder / cmp_filename(2.5, False)).exists():
+        if not (folder / cmp_filename(LOAD_KG, False)).exists():
             print("no stored CMP: learning it (a few seconds)...", flush=True)
-        robot, cmp, path = load_or_learn(folder=folder, progress=progress)
+        robot, cmp, path = load_or_learn(LOAD_KG, folder=folder, progress=progress)
         if bar:
             bar[0].update(100 - bar[0].n)
             bar[0].close()
@@ -152,10 +157,7 @@ def serve(host: str, port: int, viser_port: int, data: str | None) -> int:
         scene = start_scene(state, host, viser_port)
     except RuntimeError as exc:
         sock.close()
-        print(
-            f"error: the 3D scene cannot listen on {host}:{viser_port}: {exc} (pick another --viser-port)",
-            file=sys.stderr,
-        )
+        print(f"error: the 3D scene cannot start on {host}:{viser_port}: {exc} (see --viser-port)", file=sys.stderr)
         return 2
     except Exception as exc:  # a broken scene must not take the API down
         log.warning("the 3D scene failed to start (%s: %s); serving without it", type(exc).__name__, exc)

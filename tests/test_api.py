@@ -1,0 +1,500 @@
+"""The HTTP API end to end: ``python -m app serve`` in a subprocess with a fresh data folder.
+
+The server learns its CMP on start-up (a few seconds), so the module shares one server; the tests run
+in file order and the last one stops it with Ctrl-C (SIGINT). The 1 kHz loop runs in the server's
+process, so what the tests measure of it is what a user of the demo gets.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import types
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from app.cli import main as cli_main
+from app.robot import Robot
+from app.server.session import log_columns
+
+REPO = Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 90.0
+PEAK_N = 20.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Server:
+    """A running ``serve`` subprocess and a client for it."""
+
+    proc: subprocess.Popen[bytes]
+    client: httpx.Client
+    port: int
+    viser_port: int
+    data: Path
+    log: Path
+    startup: list[tuple[str, float, int, str]] = field(default_factory=list)  # status, progress, /api/state
+
+    def log_text(self) -> str:
+        return self.log.read_text(errors="replace")
+
+
+def serve_command(port: int, viser_port: int, data: Path) -> list[str]:
+    ports = ["--port", str(port), "--viser-port", str(viser_port)]
+    return [sys.executable, "-m", "app", "serve", *ports, "--data", str(data)]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The demo server with an empty data folder (so it learns its CMP), ready to use."""
+    tmp = tmp_path_factory.mktemp("serve")
+    data, log = tmp / "data", tmp / "server.log"
+    port, viser_port = free_port(), free_port()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    with log.open("wb") as out:
+        proc = subprocess.Popen(serve_command(port, viser_port, data), cwd=REPO, stdout=out, stderr=out, env=env)
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0)
+    srv = Server(proc, client, port, viser_port, data, log)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    try:
+        while True:
+            assert proc.poll() is None, f"the server exited with {proc.returncode}:\n{srv.log_text()}"
+            assert time.monotonic() < deadline, f"the server did not become ready:\n{srv.log_text()}"
+            try:
+                health = client.get("/api/health").json()
+                st = client.get("/api/state")
+            except httpx.TransportError:
+                time.sleep(0.1)
+                continue
+            srv.startup.append((health["status"], health["learning_progress"], st.status_code, st.text[:300]))
+            if health["status"] == "running" and st.status_code == 200:
+                break
+            time.sleep(0.1)
+        yield srv
+    finally:
+        client.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture(scope="module")
+def columns() -> list[str]:
+    return log_columns(Robot())
+
+
+def wait_until_quiet(srv: Server, timeout_s: float = 6.0) -> None:
+    """Wait until no push acts on the arms (the previous test's push has ended)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if max(srv.client.get("/api/metrics").json()["applied_n"]) == 0.0:
+            return
+        time.sleep(0.05)
+    raise AssertionError("a push is still acting on the arms")
+
+
+def push(srv: Server, **body: Any) -> dict[str, Any]:
+    r = srv.client.post("/api/push", json=body)
+    assert r.status_code == 200, r.text
+    out: dict[str, Any] = r.json()
+    assert out["applied"]
+    return out
+
+
+# -- start-up -------------------------------------------------------------------------------------
+def test_startup_reports_learning_then_runs(server: Server) -> None:
+    statuses = [s for s, _, _, _ in server.startup]
+    assert statuses[-1] == "running"
+    progress = [p for s, p, _, _ in server.startup if s == "learning"]
+    assert progress, f"the learning phase was not seen: {server.startup}"
+    assert progress == sorted(progress) and all(0.0 <= p <= 1.0 for p in progress)
+    for status, _, code, text in server.startup:
+        if status != "running":
+            assert code == 503, (status, code, text)
+            assert "not ready" in json.loads(text)["detail"]
+    log = server.log_text()
+    assert f"http://127.0.0.1:{server.port}/" in log
+    assert "learning the CMP" in log
+    assert (server.data / "cmp_6dof_2.50kg.npz").is_file()
+
+
+def test_landing_page_docs_and_static(server: Server) -> None:
+    c = server.client
+    page = c.get("/")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert "/static/app.js" in page.text
+    for asset in ("/static/app.js", "/static/style.css"):
+        assert c.get(asset).status_code == 200, asset
+    assert c.get("/docs").status_code == 200
+    spec = c.get("/openapi.json").json()
+    expected = {"/api/health", "/api/state", "/api/switches", "/api/gains", "/api/control", "/api/push"} | {
+        "/api/metrics",
+        "/api/history",
+        "/api/cmps",
+        "/api/cmps/{name}",
+        "/api/cmps/{name}/trajectory",
+        "/api/runs",
+        "/api/runs/start",
+        "/api/runs/stop",
+        "/api/runs/{run_id}",
+        "/api/runs/{run_id}/csv",
+    }
+    assert expected <= set(spec["paths"])
+    health = c.get("/api/health").json()
+    assert health["ready"] and health["version"]
+
+
+# -- control --------------------------------------------------------------------------------------
+def test_switches_change_the_terms_on_the_next_tick(server: Server) -> None:
+    c = server.client
+    wait_until_quiet(server)
+    r = c.post("/api/switches", json={"tau_vft": False})
+    assert r.status_code == 200, r.text
+    assert r.json() == {
+        "switches": {"tau_rec": True, "tau_biman": True, "tau_vft": False},
+        "variant": "biman",
+        "applied": True,
+    }
+    push(server, arm="left", direction=[0, 1, 0], peak_n=PEAK_N, duration_s=1.5)
+    time.sleep(0.6)
+    state = c.get("/api/state").json()
+    assert state["switches"]["tau_vft"] is False and state["variant"] == "biman"
+    assert np.linalg.norm(state["applied_n"]["left"]) > 5.0
+    assert np.abs(state["terms"]["tau_vft"]).max() == 0.0
+    assert np.abs(state["terms"]["tau_biman"]).max() > 0.0
+
+    r = c.post("/api/switches", json={"variant": "entire"})
+    assert r.status_code == 200 and r.json()["switches"]["tau_vft"] is True
+    state = c.get("/api/state").json()  # the POST returned after the loop applied it
+    assert state["variant"] == "entire"
+    assert np.abs(state["terms"]["tau_vft"]).max() > 1e-3, "tau_vft stays zero during a push with the switch on"
+
+    r = c.post("/api/switches", json={"variant": "rec"})
+    assert r.json()["switches"] == {"tau_rec": True, "tau_biman": False, "tau_vft": False}
+    assert np.abs(c.get("/api/state").json()["terms"]["tau_biman"]).max() == 0.0
+    assert c.post("/api/switches", json={"variant": "entire"}).status_code == 200
+
+
+def test_scripted_push_metrics(server: Server) -> None:
+    """Applied force reaches the peak; the controller's estimate is within 10 % of it."""
+    c = server.client
+    wait_until_quiet(server)
+    duration = 1.5
+    out = push(server, arm="left", direction=[0, 2, 0], peak_n=PEAK_N, start_s=0.2, duration_s=duration)
+    assert out["direction"] == [0.0, 1.0, 0.0] and out["start_s"] == 0.2
+    seen_applied, seen_estimated = [], []
+    t_end = time.monotonic() + 0.2 + duration + 0.3
+    while time.monotonic() < t_end:
+        m = c.get("/api/metrics").json()
+        seen_applied.append(m["applied_n"])
+        seen_estimated.append(m["estimated_n"])
+        time.sleep(0.05)
+    applied = np.array(seen_applied)
+    assert applied[:, 0].max() > 0.5 * PEAK_N  # the polled metrics saw the bump (polling is coarse under load)
+    assert applied[:, 1].max() == 0.0  # nothing on the right arm
+    wait_until_quiet(server)  # the bump has ended (the loop may lag the wall clock a little)
+
+    h = c.get("/api/history").json()
+    assert h["arms"] == ["left", "right"]
+    after = np.array(h["t_s"]) >= out["sim_t_s"]  # the history also holds the previous tests' pushes
+    a, e = np.array(h["applied_n"])[after], np.array(h["estimated_n"])[after]
+    k = int(np.argmax(a[:, 0]))
+    assert a[k, 0] == pytest.approx(PEAK_N, rel=0.02)
+    events = c.get("/api/metrics").json()["events"]
+    assert e[k, 0] == pytest.approx(a[k, 0], rel=0.10), (a[k - 5 : k + 5, 0], e[k - 5 : k + 5, 0], events)
+    assert len(h["t_s"]) == len(h["e_abs_m"]) == len(h["terms"]) == len(h["applied_n"])
+    assert all(v >= 0.0 for v in h["e_abs_m"])
+
+
+def test_gains_partial_update_and_validation(server: Server) -> None:
+    c = server.client
+    before = c.get("/api/gains").json()["gains"]
+    assert set(before) >= {"K_q_nm_per_rad", "K_rel_pos_n_per_m", "D_abs_pos_ns_per_m"}
+    r = c.post("/api/gains", json={"K_abs_pos_n_per_m": 30.0})
+    assert r.status_code == 200 and r.json()["applied"]
+    assert r.json()["gains"] == {**before, "K_abs_pos_n_per_m": 30.0}
+    assert c.get("/api/state").json()["gains"]["K_abs_pos_n_per_m"] == 30.0
+    bad = c.post("/api/gains", json={"K_rel_pos_n_per_m": 1e7})
+    assert bad.status_code == 400 and "K_rel_pos_n_per_m" in bad.json()["detail"]
+    assert c.post("/api/gains", json={}).status_code == 400
+    r = c.post("/api/gains", json={"K_abs_pos_n_per_m": before["K_abs_pos_n_per_m"]})
+    assert r.json()["gains"] == before
+
+
+def test_pause_resume_reset(server: Server) -> None:
+    c = server.client
+    r = c.post("/api/control", json={"action": "pause"})
+    assert r.status_code == 200 and r.json()["paused"] is True
+    t0 = c.get("/api/state").json()["sim_t_s"]
+    time.sleep(0.2)
+    assert c.get("/api/state").json()["sim_t_s"] == t0
+    assert c.post("/api/control", json={"action": "resume"}).json()["paused"] is False
+    time.sleep(0.1)
+    assert c.get("/api/state").json()["sim_t_s"] > t0
+    stopped = c.post("/api/control", json={"action": "stop"}).json()
+    assert stopped["playing"] is False
+    time.sleep(0.1)
+    assert c.get("/api/state").json()["traj_t_s"] == pytest.approx(stopped["traj_t_s"], abs=0.02)
+    assert c.post("/api/control", json={"action": "play"}).json()["playing"] is True
+    reset = c.post("/api/control", json={"action": "reset"}).json()
+    assert reset["traj_t_s"] < 0.1
+    assert any(e["kind"] == "reset" for e in c.get("/api/metrics").json()["events"])
+
+
+# -- stored data ----------------------------------------------------------------------------------
+def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: list[str]) -> None:
+    c = server.client
+    decimation = 5
+    start = c.post("/api/runs/start", json={"decimation": decimation, "note": "api test"})
+    assert start.status_code == 200, start.text
+    run_id = start.json()["run_id"]
+    t0 = time.monotonic()
+    assert c.get("/api/metrics").json()["recording"] == run_id
+    time.sleep(1.0)
+    stop = c.post("/api/runs/stop")
+    wall_s = time.monotonic() - t0
+    assert stop.status_code == 200 and stop.json()["run_id"] == run_id and not stop.json()["recording"]
+    meta = c.get(f"/api/runs/{run_id}").json()
+    assert meta["note"] == "api test" and meta["decimation"] == decimation and meta["stopped_utc"]
+    assert meta["columns"] == columns
+    assert any(r["run_id"] == run_id for r in c.get("/api/runs").json()["runs"])
+
+    r = c.get(f"/api/runs/{run_id}/csv")
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("text/csv")
+    assert r.headers["content-disposition"] == f'attachment; filename="{run_id}.csv"'
+    rows = list(csv.reader(io.StringIO(r.text)))
+    assert rows[0] == columns
+    values = np.array(rows[1:], dtype=float)
+    assert values.shape == (meta["rows"], len(columns))
+    expected_rows = wall_s * 1000.0 / decimation
+    assert 0.7 * expected_rows <= len(values) <= 1.1 * expected_rows + 2, (len(values), expected_rows)
+    dt = np.diff(values[:, columns.index("t_s")])
+    assert np.allclose(dt, decimation * 1e-3, atol=1e-4)  # consecutive, decimated ticks
+    assert np.all(values[:, columns.index("tau_vft_on")] == 1.0)
+    assert c.post("/api/runs/stop").json() == {"run_id": None, "recording": False, "meta": None}
+
+
+def test_cmps_listing_detail_and_trajectory(server: Server) -> None:
+    c = server.client
+    listing = c.get("/api/cmps").json()
+    assert listing["invalid"] == []
+    (info,) = listing["cmps"]
+    assert info["name"] == "cmp_6dof_2.50kg" and info["active"] and info["model_matches"]
+    assert info["load_kg"] == 2.5 and info["n_kernels_q"] == 60 and info["n_joints"] == 12
+    assert info["fit_rms_max_q_rad"] < 1e-3 and info["created_utc"] and info["model_hash"]
+    detail = c.get("/api/cmps/cmp_6dof_2.50kg").json()
+    w = detail["weights"]
+    assert np.array(w["dmp_w"]).shape == (12, info["n_kernels_q"])
+    assert np.array(w["torque_w"]).shape == (12, info["n_kernels_tau"])
+    assert len(detail["joint_names"]) == 12 and set(detail["fit_rms"]) == {"q_rad", "tau_nm"}
+    traj = c.get("/api/cmps/cmp_6dof_2.50kg/trajectory", params={"dt_s": 0.05}).json()
+    t = np.array(traj["t_s"])
+    assert t[0] == 0.0 and t[-1] >= info["duration_s"] and np.allclose(np.diff(t), 0.05)
+    assert np.array(traj["q_d"]).shape == np.array(traj["tau_f"]).shape == (len(t), 12)
+    assert np.isfinite(traj["q_d"]).all()
+
+
+# -- latency --------------------------------------------------------------------------------------
+def test_api_latency(server: Server) -> None:
+    c = server.client
+    for path in ("/api/health", "/api/state", "/api/metrics"):
+        times = []
+        for _ in range(30):
+            t0 = time.perf_counter()
+            assert c.get(path).status_code == 200
+            times.append(time.perf_counter() - t0)
+        p50, p90 = np.percentile(times, [50, 90]) * 1e3
+        print(f"\nlatency {path}: p50 {p50:.1f} ms, p90 {p90:.1f} ms")
+        assert p50 < 100.0, f"{path} answers in {p50:.0f} ms (median)"
+
+
+# -- bad input ------------------------------------------------------------------------------------
+JSON = {"content-type": "application/json"}
+BAD_REQUESTS: list[tuple[str, str, str | None, set[int]]] = [
+    # method, path, raw body, accepted statuses
+    ("POST", "/api/push", '{"peak_n": 20,', {422}),
+    ("POST", "/api/push", "not json at all", {422}),
+    ("POST", "/api/push", '{"peak_n": NaN}', {422}),
+    ("POST", "/api/push", '{"peak_n": Infinity}', {422}),
+    ("POST", "/api/push", '{"peak_n": -Infinity}', {422}),
+    ("POST", "/api/push", '{"peak_n": 1e999}', {422}),
+    ("POST", "/api/push", '{"peak_n": 1e300}', {400}),
+    ("POST", "/api/push", '{"peak_n": -5}', {400}),
+    ("POST", "/api/push", '{"duration_s": -1}', {400}),
+    ("POST", "/api/push", '{"duration_s": 0}', {400}),
+    ("POST", "/api/push", '{"start_s": -1}', {422}),
+    ("POST", "/api/push", '{"start_s": 1e300}', {422}),
+    ("POST", "/api/push", '{"direction": [0, 0, 0]}', {400}),
+    ("POST", "/api/push", '{"direction": [1e308, 1e308, 0]}', {422}),
+    ("POST", "/api/push", '{"direction": [NaN, 1, 0]}', {422}),
+    ("POST", "/api/push", '{"direction": [1, 2]}', {422}),
+    ("POST", "/api/push", '{"arm": "middle"}', {422}),
+    ("POST", "/api/push", '{"peak_n": "1", "duration_s": 0.05}', {200, 422}),  # lax numbers: fine either way
+    ("POST", "/api/push", '{"extra": 1}', {422}),
+    ("POST", "/api/push", "[]", {422}),
+    ("POST", "/api/push", "[" * 5000 + "]" * 5000, {400, 422}),
+    ("POST", "/api/switches", "{}", {422}),
+    ("POST", "/api/switches", '{"tau_vft": "off"}', {422}),
+    ("POST", "/api/switches", '{"variant": "nope"}', {422}),
+    ("POST", "/api/switches", '{"variant": "rec", "tau_vft": true}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": -1}', {400}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": NaN}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 1e308}', {400}),
+    ("POST", "/api/gains", '{"unknown_gain": 1}', {422}),
+    ("POST", "/api/control", '{"action": "explode"}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": 0}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": 1001}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": 2.5}', {422}),
+    ("POST", "/api/runs/start", '{"note": "' + "x" * 201 + '"}', {422}),
+    ("POST", "/api/runs/start", '{"note": "' + "x" * 20_000 + '"}', {413}),
+    ("GET", "/api/runs/run-20000101-000000-abcdef", None, {404}),
+    ("GET", "/api/runs/run-20000101-000000-abcdef/csv", None, {404}),
+    ("GET", "/api/runs/not-a-run", None, {400}),
+    ("GET", "/api/runs/not-a-run/csv", None, {400}),
+    ("GET", "/api/runs/..%2F..%2Fetc%2Fpasswd/csv", None, {400, 404}),
+    ("GET", "/api/runs/..%2F..%2Fetc%2Fpasswd", None, {400, 404}),
+    ("GET", "/api/runs/%2E%2E%2F%2E%2E%2Fpyproject.toml/csv", None, {400, 404}),
+    ("GET", "/api/runs/run-20000101-000000-abcdef%2F..%2F..%2Fx/csv", None, {400, 404}),
+    ("GET", "/api/runs/" + "r" * 5000, None, {400, 404, 422}),
+    ("GET", "/api/cmps/..%2Fx", None, {400, 404}),
+    ("GET", "/api/cmps/..%2F..%2Fetc%2Fpasswd/trajectory", None, {400, 404}),
+    ("GET", "/api/cmps/cmp_6dof_2.50kg.npz", None, {400}),
+    ("GET", "/api/cmps/cmp_6dof_9.99kg", None, {404}),
+    ("GET", "/api/cmps/cmp_6dof_9.99kg/trajectory", None, {404}),
+    ("GET", "/api/cmps/cmp_6dof_2.50kg/trajectory?dt_s=0", None, {422}),
+    ("GET", "/api/cmps/cmp_6dof_2.50kg/trajectory?dt_s=nan", None, {422}),
+    ("GET", "/api/cmps/cmp_6dof_2.50kg/trajectory?dt_s=abc", None, {422}),
+    ("GET", "/static/..%2F..%2Fpyproject.toml", None, {400, 404}),
+    ("GET", "/api/nothing-here", None, {404}),
+    ("DELETE", "/api/push", None, {405}),
+]
+
+
+@pytest.mark.parametrize(("method", "path", "body", "statuses"), BAD_REQUESTS, ids=lambda v: str(v)[:40])
+def test_bad_input_is_refused(server: Server, method: str, path: str, body: str | None, statuses: set[int]) -> None:
+    r = server.client.request(method, path, content=body, headers=JSON if body is not None else None)
+    assert r.status_code in statuses, f"{method} {path} {body!r:.60}: {r.status_code} {r.text[:300]}"
+    if r.status_code >= 400 and r.headers.get("content-type", "").startswith("application/json"):
+        assert isinstance(r.json()["detail"], str) and r.json()["detail"]
+    assert "root:" not in r.text  # nothing of /etc/passwd
+
+
+def test_non_json_content_type_is_refused(server: Server) -> None:
+    r = server.client.post("/api/push", content='{"peak_n": 20}', headers={"content-type": "text/plain"})
+    assert r.status_code == 422
+
+
+def test_server_still_healthy_after_bad_input(server: Server) -> None:
+    wait_until_quiet(server)
+    time.sleep(0.3)
+    rates = []
+    for _ in range(10):  # the rate is measured over the last ~2 s; a loaded machine may dip for a moment
+        health = server.client.get("/api/health").json()
+        assert health["status"] == "running" and health["ready"]
+        rates.append(health["loop_rate_hz"])
+        if rates[-1] > 900.0:
+            break
+        time.sleep(0.5)
+    print(f"\nloop rate after the tests: {', '.join(f'{r:.1f}' for r in rates)} Hz")
+    assert max(rates) > 900.0
+    loop = server.client.get("/api/metrics").json()["loop"]
+    print(f"loop: {json.dumps(loop)}")
+    events = server.client.get("/api/metrics").json()["events"]
+    assert not [e for e in events if e["kind"] in ("command_error", "divergence")], events
+    assert server.proc.poll() is None
+    assert "Traceback" not in server.log_text()
+
+
+# -- the process ----------------------------------------------------------------------------------
+# The refusals happen before anything starts, so they run in-process through the CLI (fast); in a
+# thread, so that a server that wrongly starts fails the test instead of blocking it.
+def cli_serve(args: list[str], timeout_s: float = 30.0) -> int:
+    result: list[int] = []
+    worker = threading.Thread(target=lambda: result.append(cli_main(["serve", *args])), daemon=True)
+    worker.start()
+    worker.join(timeout_s)
+    assert result, f"serve {args} did not refuse to start within {timeout_s} s"
+    return result[0]
+
+
+def test_busy_port_is_refused(server: Server, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = cli_serve(["--port", str(server.port), "--viser-port", str(free_port()), "--data", str(tmp_path)])
+    assert code == 2
+    assert f"cannot listen on 127.0.0.1:{server.port}" in capsys.readouterr().err
+
+
+class BusyScene:
+    """Stands in for app.server.scene.SceneServer when its port is taken (start raises RuntimeError)."""
+
+    def __init__(self, state: object, host: str, port: int) -> None:
+        self.port = port
+
+    def start(self) -> int:
+        raise RuntimeError(f"port {self.port} is busy")
+
+    def stop(self) -> None:
+        pass
+
+
+def test_busy_scene_port_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "app.server.scene", types.SimpleNamespace(SceneServer=BusyScene))
+    port, viser_port = free_port(), free_port()
+    code = cli_serve(["--port", str(port), "--viser-port", str(viser_port), "--data", str(tmp_path)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"port {viser_port} is busy" in err and "--viser-port" in err
+    with socket.socket() as s:  # the API port was released again
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+
+
+def test_unwritable_data_folder_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    code = cli_serve(["--port", str(free_port()), "--viser-port", str(free_port()), "--data", str(blocker)])
+    assert code == 2
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_and_completes_the_recording(server: Server, columns: list[str]) -> None:
+    """Last test of the module: SIGINT ends the server with 0, and the open run log is complete."""
+    run_id = server.client.post("/api/runs/start", json={"decimation": 10}).json()["run_id"]
+    time.sleep(0.5)
+    server.proc.send_signal(signal.SIGINT)
+    assert server.proc.wait(timeout=20) == 0, server.log_text()
+    meta = json.loads((server.data / "runs" / f"{run_id}.json").read_text())
+    assert meta["stopped_utc"] is not None
+    text = (server.data / "runs" / f"{run_id}.csv").read_text()
+    assert text.endswith("\n")
+    lines = text.splitlines()
+    assert lines[0].split(",") == columns and len(lines) - 1 == meta["rows"] > 0
+    assert all(math.isfinite(float(v)) for v in lines[-1].split(","))
+    log = server.log_text()
+    assert f"closed the recording {run_id}" in log and "stopped" in log
