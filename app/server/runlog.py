@@ -142,15 +142,20 @@ class RunRecorder:
                 last_flush = time.monotonic()
         self._csv.flush()
         self._csv.close()
-
-    def stop(self) -> dict[str, Any]:
-        """Finish the file and return the final metadata."""
-        self._queue.put(None)
-        self._thread.join(timeout=30.0)
         self._meta.update(
             rows=self.rows_written,
             dropped_rows=self._dropped,
             stopped_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         )
         self._write_meta()
+
+    def stop(self) -> int:
+        """Ask the writer to finish (never blocks: safe in the control loop); returns the rows queued in all."""
+        total = self.rows_written + self._queue.qsize()
+        self._queue.put(None)
+        return total
+
+    def join(self, timeout_s: float = 30.0) -> dict[str, Any]:
+        """Wait until the file and its metadata are complete; return the final metadata."""
+        self._thread.join(timeout=timeout_s)
         return dict(self._meta)

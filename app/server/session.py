@@ -279,6 +279,7 @@ class LiveSession:
             self._thread = None
         if self._recorder is not None:
             self._recorder.stop()
+            self._recorder.join()
             self._recorder = None
 
     @property
@@ -390,7 +391,7 @@ class LiveSession:
             self._playing = cmd.playing
         elif isinstance(cmd, StartRecording):
             if self._recorder is not None:
-                self._recorder.stop()
+                self._recorder.stop()  # its writer finishes the file in the background
             self._recorder = RunRecorder(
                 self.runs,
                 log_columns(self.robot),
@@ -400,8 +401,8 @@ class LiveSession:
             self._record_tick = 0
             self.event("recording", f"recording {self._recorder.run_id}")
         elif isinstance(cmd, StopRecording) and self._recorder is not None:
-            meta = self._recorder.stop()
-            self.event("recording", f"stopped {meta['run_id']} with {meta['rows']} rows")
+            rows = self._recorder.stop()  # the writer thread completes the file; the loop does not wait
+            self.event("recording", f"stopped {self._recorder.run_id} with {rows} rows")
             self._recorder = None
 
     def _reset(self) -> None:
