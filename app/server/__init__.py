@@ -81,12 +81,15 @@ def start_scene(state: ServerState, host: str, port: int) -> Scene | None:
     return scene
 
 
-def run_session(state: ServerState, folder: Path, lock: threading.Lock, stopping: threading.Event) -> None:
+def run_session(
+    state: ServerState, folder: Path, lock: threading.Lock, stopping: threading.Event, in_process: bool = False
+) -> None:
     """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
     from tqdm import tqdm
 
     from app.learning import cmp_filename, load_or_learn
-    from app.server.session import LiveSession
+    from app.server.remote import SessionProcess
+    from app.server.session import LiveSession, SessionAPI
 
     bar: list[Any] = []
 
@@ -106,11 +109,19 @@ def run_session(state: ServerState, folder: Path, lock: threading.Lock, stopping
             bar[0].close()
         state.learning_progress = 1.0
         state.extra["cmp_file"] = path.name
-        session = LiveSession(robot, cmp, state.runs)
+        session: SessionAPI
+        if in_process:
+            live = LiveSession(robot, cmp, state.runs)
+            live.start()
+            session = live
+        else:  # the loop gets a process (and a core) of its own: the web threads cannot stall it
+            remote = SessionProcess(robot, path, state.runs)
+            remote.start()
+            session = remote
         with lock:
             if stopping.is_set():
+                session.stop()
                 return
-            session.start()
             state.session = session
             state.status = "running"
         print(f"live session running ({path.name}, load {cmp.load_kg:g} kg)", flush=True)

@@ -38,13 +38,12 @@ from app.experiment import PushProfile
 from app.robot import ARMS
 from app.server.runlog import RUN_ID_PATTERN, check_run_id
 from app.server.session import (
-    SNAPSHOT_EVERY_TICKS,
     Command,
-    LiveSession,
     Pause,
     PlayTrajectory,
     Reset,
     ScriptedPush,
+    SessionAPI,
     SetGains,
     SetSwitches,
     Snapshot,
@@ -612,7 +611,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
     app.add_exception_handler(RequestValidationError, validation_error)
 
     # -- session access ----------------------------------------------------------------------------
-    def session() -> LiveSession:
+    def session() -> SessionAPI:
         """The live session, or 503 saying why there is none yet."""
         s = state.session
         if s is None:
@@ -625,22 +624,23 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
             raise HTTPException(status_code=503, detail="the control loop is not running")
         return s
 
-    def submit(s: LiveSession, *commands: Command) -> bool:
+    def submit(s: SessionAPI, *commands: Command) -> bool:
         """Queue commands and wait until a snapshot taken after them is published (True if it was)."""
-        seen = s.snapshot().tick
+        last = 0
         try:
             for cmd in commands:
-                s.submit(cmd)
+                last = s.submit(cmd)
         except InputError as exc:  # the queue is full
             raise HTTPException(status_code=429, detail=str(exc)) from exc
         deadline = time.monotonic() + APPLY_TIMEOUT_S
         while time.monotonic() < deadline:
-            if s.snapshot().tick > seen + SNAPSHOT_EVERY_TICKS:
+            snap = s.snapshot()
+            if snap.commands_applied >= last and snap.tick > 0:  # the snapshot was taken after them
                 return True
             time.sleep(0.001)
         return False
 
-    def wait_for(s: LiveSession, done: Callable[[Snapshot], bool]) -> bool:
+    def wait_for(s: SessionAPI, done: Callable[[Snapshot], bool]) -> bool:
         """Wait (up to APPLY_TIMEOUT_S) until a snapshot satisfies done."""
         deadline = time.monotonic() + APPLY_TIMEOUT_S
         while time.monotonic() < deadline:
@@ -649,7 +649,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
             time.sleep(0.001)
         return False
 
-    def loop_summary(s: LiveSession) -> dict[str, float]:
+    def loop_summary(s: SessionAPI) -> dict[str, float]:
         for _ in range(3):  # the loop appends to the deques while we read them
             try:
                 return s.stats.summary()
@@ -693,7 +693,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
             tick=snap.tick,
             sim_t_s=finite(snap.sim_t_s),
             traj_t_s=finite(snap.traj_t_s),
-            task_duration_s=finite(s.reference.duration_s),
+            task_duration_s=finite(snap.task_duration_s),
             paused=snap.paused,
             playing=snap.playing,
             safety_stop=snap.safety_stop,

@@ -45,11 +45,11 @@ from app.errors import InputError
 from app.robot import ARMS, Arm, check_arm
 from app.server.session import (
     Command,
-    LiveSession,
     Pause,
     PlayTrajectory,
     ReleaseClient,
     Reset,
+    SessionAPI,
     SetGains,
     SetHandleForce,
     SetSwitches,
@@ -525,7 +525,7 @@ class SceneServer:
         return None
 
     @staticmethod
-    def _submit(session: LiveSession, command: Command) -> None:
+    def _submit(session: SessionAPI, command: Command) -> None:
         try:
             session.submit(command)
         except InputError as exc:  # a full queue: drop this one, the next event sends again
@@ -547,7 +547,7 @@ class SceneServer:
             return f"**{st.status}**: learning the CMP, {progress:.0f} %. The scene appears when it is ready."
         return f"**{st.status}** (clients: {st.scene_clients})"
 
-    def _build(self, session: LiveSession) -> None:
+    def _build(self, session: SessionAPI) -> None:
         """Create every scene node and GUI element, once."""
         with self._lock:
             if self._built.is_set():
@@ -559,7 +559,7 @@ class SceneServer:
         for client in self.server.get_clients().values():
             self._on_client_connect_event(client)
 
-    def _build_scene(self, session: LiveSession) -> None:
+    def _build_scene(self, session: SessionAPI) -> None:
         scene = self.server.scene
         model = session.robot.mj_model
         snap = session.snapshot()
@@ -625,7 +625,7 @@ class SceneServer:
             wxyz=quat,
         )
 
-    def _build_gui(self, session: LiveSession) -> None:
+    def _build_gui(self, session: SessionAPI) -> None:
         gui = self.server.gui
         snap = session.snapshot()
         with gui.add_folder("Feed-forward terms", order=10):
@@ -775,7 +775,7 @@ class SceneServer:
             for handle, i in idle:
                 handle.position = snap.tcp_m[i]
 
-    def _sync_gui(self, session: LiveSession, snap: Snapshot) -> None:
+    def _sync_gui(self, session: SessionAPI, snap: Snapshot) -> None:
         """Show the session's switches/gains/state in the GUI (changes from the API or other tabs)."""
         now = time.time()
 
@@ -802,7 +802,7 @@ class SceneServer:
         self.gui_metrics.content = self._metrics_text(session)
 
     @staticmethod
-    def _metrics_text(session: LiveSession) -> str:
+    def _metrics_text(session: SessionAPI) -> str:
         m = session.metrics()
         loop = m["loop"]
         lines = [
@@ -827,7 +827,7 @@ class SceneServer:
             lines += [f"- t={e['sim_t_s']:.1f} s, {e['kind']}: {e['message']}" for e in reversed(events)]
         return "\n".join(lines)
 
-    def _update_plots(self, session: LiveSession) -> None:
+    def _update_plots(self, session: SessionAPI) -> None:
         h = session.history()
         if len(h["t_s"]) < 2:
             return

@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -160,6 +160,8 @@ class Snapshot(NamedTuple):
     q_d: np.ndarray
     recording: str | None
     vft_translation: str = "force"
+    task_duration_s: float = 0.0
+    commands_applied: int = 0
 
 
 @dataclass
@@ -224,6 +226,9 @@ class LiveSession:
         self.controller = Controller(robot, self.reference, config or ControllerConfig())
         self._pin_data = robot.pin_model.createData()
         self._commands: queue.Queue[Command] = queue.Queue(maxsize=10_000)
+        self._submit_lock = threading.Lock()
+        self._submitted = 0
+        self._applied = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -249,12 +254,19 @@ class LiveSession:
         self._snapshot = self._make_snapshot(None)
 
     # -- public API (any thread) -------------------------------------------------------------------
-    def submit(self, command: Command) -> None:
-        """Queue a command for the next tick (never blocks; a full queue is an InputError)."""
-        try:
-            self._commands.put_nowait(command)
-        except queue.Full:
-            raise InputError("the command queue is full; try again") from None
+    def submit(self, command: Command) -> int:
+        """Queue a command for the next tick (never blocks; a full queue is an InputError).
+
+        Returns:
+            Its sequence number: once ``snapshot().commands_applied`` reaches it, it has taken effect.
+        """
+        with self._submit_lock:
+            try:
+                self._commands.put_nowait(command)
+            except queue.Full:
+                raise InputError("the command queue is full; try again") from None
+            self._submitted += 1
+            return self._submitted
 
     def snapshot(self) -> Snapshot:
         return self._snapshot
@@ -362,6 +374,7 @@ class LiveSession:
                 self._apply(cmd)
             except Exception as exc:  # a bad command must never stop the loop
                 self.event("command_error", f"{type(cmd).__name__}: {exc}")
+            self._applied += 1
 
     def _apply(self, cmd: Command) -> None:
         if isinstance(cmd, SetSwitches):
@@ -513,21 +526,56 @@ class LiveSession:
             q_d=terms.q_d.copy() if terms is not None else self.reference.q_d[0].copy(),
             recording=self._recorder.run_id if self._recorder is not None else None,
             vft_translation=self.controller.config.vft_translation,
+            task_duration_s=self.reference.duration_s,
+            commands_applied=self._applied,
         )
 
     def metrics(self) -> dict[str, Any]:
-        s = self._snapshot
-        return {
-            "sim_t_s": s.sim_t_s,
-            "traj_t_s": s.traj_t_s,
-            "e_abs_m": s.e_abs_m,
-            "e_rel_m": s.e_rel_m,
-            "e_rel_rot_rad": s.e_rel_rot_rad,
-            "applied_n": [float(np.linalg.norm(f)) for f in s.applied_n],
-            "estimated_n": [float(np.linalg.norm(f)) for f in s.estimated_n],
-            "safety_stop": s.safety_stop,
-            "paused": s.paused,
-            "playing": s.playing,
-            "recording": s.recording,
-            "loop": self.stats.summary(),
-        }
+        return metrics_of(self._snapshot, self.stats.summary())
+
+
+class LoopSummaryLike(Protocol):
+    def summary(self) -> dict[str, float]: ...
+
+
+class SessionAPI(Protocol):
+    """What the web layer uses of a session: LiveSession in-process, or SessionProcess (app.server.remote)."""
+
+    robot: Robot
+    runs: RunStore
+    events: collections.deque[dict[str, Any]]
+    history_joint: int
+
+    @property
+    def stats(self) -> LoopSummaryLike: ...
+
+    @property
+    def running(self) -> bool: ...
+
+    def submit(self, command: Command) -> int: ...
+
+    def snapshot(self) -> Snapshot: ...
+
+    def history(self) -> dict[str, list[Any]]: ...
+
+    def metrics(self) -> dict[str, Any]: ...
+
+    def stop(self) -> None: ...
+
+
+def metrics_of(s: Snapshot, loop: dict[str, float]) -> dict[str, Any]:
+    """The live metrics of a snapshot and the loop's timing summary (what /api/metrics serves)."""
+    return {
+        "sim_t_s": s.sim_t_s,
+        "traj_t_s": s.traj_t_s,
+        "e_abs_m": s.e_abs_m,
+        "e_rel_m": s.e_rel_m,
+        "e_rel_rot_rad": s.e_rel_rot_rad,
+        "applied_n": [float(np.linalg.norm(f)) for f in s.applied_n],
+        "estimated_n": [float(np.linalg.norm(f)) for f in s.estimated_n],
+        "safety_stop": s.safety_stop,
+        "paused": s.paused,
+        "playing": s.playing,
+        "recording": s.recording,
+        "loop": loop,
+    }

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from app.server.runlog import RunStore
-from app.server.session import LiveSession
+from app.server.session import SessionAPI
 
 Status = Literal["starting", "learning", "running", "error"]
 
@@ -29,7 +29,7 @@ class ServerState:
     data_dir: Path
     runs: RunStore
     viser_port: int | None = None
-    session: LiveSession | None = None
+    session: SessionAPI | None = None
     status: Status = "starting"
     learning_progress: float = 0.0
     error: str | None = None
