@@ -177,6 +177,7 @@ def test_switches_change_the_terms_on_the_next_tick(server: Server) -> None:
     assert r.json() == {
         "switches": {"tau_rec": True, "tau_biman": True, "tau_vft": False},
         "variant": "biman",
+        "vft_translation": "force",
         "applied": True,
     }
     push(server, arm="left", direction=[0, 1, 0], peak_n=PEAK_N, duration_s=1.5)
@@ -228,6 +229,17 @@ def test_scripted_push_metrics(server: Server) -> None:
     assert e[k, 0] == pytest.approx(a[k, 0], rel=0.10), (a[k - 5 : k + 5, 0], e[k - 5 : k + 5, 0], events)
     assert len(h["t_s"]) == len(h["e_abs_m"]) == len(h["terms"]) == len(h["applied_n"])
     assert all(v >= 0.0 for v in h["e_abs_m"])
+
+
+def test_force_translation_is_selectable(server: Server) -> None:
+    c = server.client
+    assert c.get("/api/state").json()["vft_translation"] == "force"
+    r = c.post("/api/switches", json={"vft_translation": "displacement"})
+    assert r.status_code == 200 and r.json()["applied"] and r.json()["vft_translation"] == "displacement"
+    assert c.get("/api/state").json()["vft_translation"] == "displacement"
+    assert c.post("/api/switches", json={"vft_translation": "teleport"}).status_code == 422
+    r = c.post("/api/switches", json={"vft_translation": "force"})
+    assert r.json()["vft_translation"] == "force"
 
 
 def test_gains_partial_update_and_validation(server: Server) -> None:

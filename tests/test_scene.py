@@ -287,3 +287,23 @@ def test_joint_dropdown_sets_the_history_joint(session: LiveSession, state: Serv
         assert session.history_joint == 3
     finally:
         scene.stop()
+
+
+def test_translation_dropdown_and_api_field_select_the_force_translation(robot, short_cmp, short_reference, tmp_path):  # type: ignore[no-untyped-def]
+    from pathlib import Path
+
+    from app.server.runlog import RunStore
+    from app.server.scene import SceneServer
+    from app.server.session import LiveSession
+    from app.server.state import ServerState
+
+    session = LiveSession(robot, short_cmp[0], RunStore(tmp_path / "runs"), reference=short_reference)
+    state = ServerState(data_dir=Path(tmp_path), runs=session.runs, session=session, status="running")
+    scene = SceneServer(state, "127.0.0.1", 0)
+    assert session.snapshot().vft_translation == "force"
+    assert scene._on_translation_changed("displacement") == "displacement"
+    for _ in range(17):  # the next snapshot (every 16 ticks) carries it
+        session.tick()
+    assert session.controller.config.vft_translation == "displacement"
+    assert session.snapshot().vft_translation == "displacement"
+    assert scene._on_translation_changed("teleport") is None  # unknown names are not sent

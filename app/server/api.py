@@ -46,6 +46,7 @@ from app.server.session import (
     SessionAPI,
     SetGains,
     SetSwitches,
+    SetTranslation,
     Snapshot,
     StartRecording,
     StopRecording,
@@ -176,6 +177,7 @@ class StateResponse(BaseModel):
     safety_stop: bool
     switches: SwitchesModel
     variant: str | None = Field(description="the paper's variant these switches form, if any")
+    vft_translation: str = Field(description="what tau_vft copies: force (the paper) or displacement")
     gains: GainsModel
     recording: str | None = Field(description="id of the run being recorded")
     e_abs_m: float = Field(description="|absolute position error|")
@@ -252,14 +254,17 @@ class SwitchesRequest(RequestModel):
     tau_rec: StrictBool | None = None
     tau_biman: StrictBool | None = None
     tau_vft: StrictBool | None = None
+    vft_translation: Literal["force", "displacement"] | None = Field(
+        None, description="what tau_vft copies: the estimated force (the paper) or the TCP displacement"
+    )
 
     @model_validator(mode="after")
     def one_form(self) -> SwitchesRequest:
         booleans = (self.tau_rec, self.tau_biman, self.tau_vft)
         if self.variant is not None and any(b is not None for b in booleans):
             raise ValueError("give either a variant or switches, not both")
-        if self.variant is None and all(b is None for b in booleans):
-            raise ValueError("give a variant or at least one of tau_rec, tau_biman, tau_vft")
+        if self.variant is None and all(b is None for b in booleans) and self.vft_translation is None:
+            raise ValueError("give a variant, vft_translation, or at least one of tau_rec, tau_biman, tau_vft")
         return self
 
 
@@ -268,6 +273,7 @@ class SwitchesResponse(BaseModel):
 
     switches: SwitchesModel
     variant: str | None
+    vft_translation: str
     applied: bool = Field(description="the loop applied the change before this response")
 
 
@@ -699,6 +705,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
             safety_stop=snap.safety_stop,
             switches=switches_model(snap.switches),
             variant=variant_of(snap.switches),
+            vft_translation=snap.vft_translation,
             gains=gains_model(snap.gains),
             recording=snap.recording,
             e_abs_m=finite(snap.e_abs_m),
@@ -768,9 +775,17 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
                 tau_biman=cur.tau_biman if body.tau_biman is None else body.tau_biman,
                 tau_vft=cur.tau_vft if body.tau_vft is None else body.tau_vft,
             )
-        applied = submit(s, SetSwitches(new))
-        current = s.snapshot().switches
-        return SwitchesResponse(switches=switches_model(current), variant=variant_of(current), applied=applied)
+        commands: list[Command] = [SetSwitches(new)]
+        if body.vft_translation is not None:
+            commands.append(SetTranslation(body.vft_translation))
+        applied = submit(s, *commands)
+        snap = s.snapshot()
+        return SwitchesResponse(
+            switches=switches_model(snap.switches),
+            variant=variant_of(snap.switches),
+            vft_translation=snap.vft_translation,
+            applied=applied,
+        )
 
     @app.get("/api/gains", response_model=GainsResponse, responses=SESSION_RESPONSES, tags=["control"])
     def get_gains() -> GainsResponse:

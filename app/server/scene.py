@@ -53,6 +53,7 @@ from app.server.session import (
     SetGains,
     SetHandleForce,
     SetSwitches,
+    SetTranslation,
     Snapshot,
     StartRecording,
     StopRecording,
@@ -213,6 +214,7 @@ class SceneServer:
     gui_handle_k: viser.GuiSliderHandle[float]
     gui_show_frames: viser.GuiCheckboxHandle
     gui_joint: viser.GuiDropdownHandle[str]
+    gui_translation: viser.GuiDropdownHandle[str]
     gui_plot_errors: viser.GuiUplotHandle
     gui_plot_forces: viser.GuiUplotHandle
     gui_plot_terms: viser.GuiUplotHandle
@@ -454,6 +456,14 @@ class SceneServer:
             self._submit(session, SetSwitches(new))
         return new
 
+    def _on_translation_changed(self, translation: str) -> str | None:
+        """The translation dropdown changed: what tau_vft copies, the force (paper) or the displacement."""
+        session = self._state.session
+        if session is None or self._in_sync() or translation not in ("force", "displacement"):
+            return None
+        self._submit(session, SetTranslation(translation))  # type: ignore[arg-type]
+        return translation
+
     def _on_gain_changed(self, field: str, value: float) -> Gains | None:
         """A gain slider moved: send the gains with this field changed (the others as they are).
 
@@ -633,6 +643,14 @@ class SceneServer:
                 box = gui.add_checkbox(name, bool(getattr(snap.switches, name)))
                 box.on_update(self._switch_callback(name))
                 self.gui_switches[name] = box
+            self.gui_translation = gui.add_dropdown(
+                "tau_vft copies", ("force", "displacement"), initial_value=snap.vft_translation
+            )
+
+            @self.gui_translation.on_update
+            def _(_: Any) -> None:
+                self._on_translation_changed(str(self.gui_translation.value))
+
         with gui.add_folder("Gains", order=20):
             for field, (label, lo, hi, step) in GAIN_SLIDERS.items():
                 value = float(np.clip(getattr(snap.gains, field), lo, hi))
@@ -794,6 +812,8 @@ class SceneServer:
             joint = session.robot.joint_names[session.history_joint]
             if self.gui_joint.value != joint and free(self.gui_joint):
                 _assign(self.gui_joint, joint)
+            if self.gui_translation.value != snap.vft_translation and free(self.gui_translation):
+                _assign(self.gui_translation, snap.vft_translation)
         self.gui_pause.label = "Resume" if snap.paused else "Pause"
         self.gui_pause.icon = viser.Icon.PLAYER_PLAY if snap.paused else viser.Icon.PLAYER_PAUSE
         self.gui_trajectory.label = "Start trajectory" if not snap.playing else "Stop trajectory"
