@@ -127,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=port, default=8000)
     p.add_argument("--viser-port", type=port, default=8080)
     p.add_argument("--data", default=None)
+    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
     return parser
 
 
@@ -239,7 +240,7 @@ def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")
-    return serve(args.host, args.port, args.viser_port, args.data)
+    return serve(args.host, args.port, args.viser_port, args.data, args.redundant)
 
 
 COMMANDS = {

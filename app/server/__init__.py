@@ -82,7 +82,12 @@ def start_scene(state: ServerState, host: str, port: int) -> Scene | None:
 
 
 def run_session(
-    state: ServerState, folder: Path, lock: threading.Lock, stopping: threading.Event, in_process: bool = False
+    state: ServerState,
+    folder: Path,
+    lock: threading.Lock,
+    stopping: threading.Event,
+    in_process: bool = False,
+    redundant: bool = False,
 ) -> None:
     """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
     from tqdm import tqdm
@@ -101,9 +106,9 @@ def run_session(
 
     state.status = "learning"
     try:
-        if not (folder / cmp_filename(LOAD_KG, False)).exists():
+        if not (folder / cmp_filename(LOAD_KG, redundant)).exists():
             print("no stored CMP: learning it (a few seconds)...", flush=True)
-        robot, cmp, path = load_or_learn(LOAD_KG, folder=folder, progress=progress)
+        robot, cmp, path = load_or_learn(LOAD_KG, redundant, folder=folder, progress=progress)
         if bar:
             bar[0].update(100 - bar[0].n)
             bar[0].close()
@@ -131,7 +136,7 @@ def run_session(
         print(f"error: the live session could not start: {state.error}", file=sys.stderr, flush=True)
 
 
-def serve(host: str, port: int, viser_port: int, data: str | None) -> int:
+def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bool = False) -> int:
     """Run the live demo until Ctrl-C; returns the process exit code (2: bad data folder or busy port).
 
     Args:
@@ -139,6 +144,7 @@ def serve(host: str, port: int, viser_port: int, data: str | None) -> int:
         port: port of the landing page and the API.
         viser_port: port of the 3D scene.
         data: the data folder (None: $BIMANUAL_CMP_DATA or ./data).
+        redundant: 7-joint arms (E1 unlocked) with the null-space posture task.
     """
     from app.learning import data_dir
 
@@ -175,7 +181,9 @@ def serve(host: str, port: int, viser_port: int, data: str | None) -> int:
         scene = None
 
     lock, stopping = threading.Lock(), threading.Event()
-    worker = threading.Thread(target=run_session, args=(state, folder, lock, stopping), name="learn", daemon=True)
+    worker = threading.Thread(
+        target=run_session, args=(state, folder, lock, stopping, False, redundant), name="learn", daemon=True
+    )
     worker.start()
 
     shown = url_host(host)
