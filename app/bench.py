@@ -19,7 +19,8 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
 
     Returns:
         mj_step_us, tick_us, ratio, realtime_factor (of a pushed offline episode of the entire
-        controller, with its per-tick recording), and the sizes timed.
+        controller, with its per-tick recording), warmup_s (building the controller and its first
+        ticks, where the compiled kernels load or compile), and the sizes timed.
     """
     robot, cmp, _ = load_or_learn(folder=folder)
     reference = reference_from_cmp(robot, cmp)
@@ -36,7 +37,15 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
         mujoco.mj_step(model, data)
     mj_step_us = (time.perf_counter() - t0) / n * 1e6
 
+    # a few ticks first: the compiled kernels (app.fastpath) load from their cache, or compile, on the
+    # first call; that one-off cost is reported apart from the per-tick time
+    t0 = time.perf_counter()
     controller = Controller(robot, reference, ControllerConfig())
+    meas = plant.reset(reference.q_d[0])
+    for _ in range(3):
+        meas = plant.step(controller.step(meas.t_s, meas.q, meas.qd, meas.tau_measured).tau_u)
+    warmup_s = time.perf_counter() - t0
+    controller.reset()
     meas = plant.reset(reference.q_d[0])
     t0 = time.perf_counter()
     for _ in range(n):
@@ -54,6 +63,7 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
         "tick_us": tick_us,
         "ratio": tick_us / mj_step_us,
         "realtime_factor": sim_s / episode.wall_s,
+        "warmup_s": warmup_s,
         "ticks": n,
         "n_q": robot.n_q,
         "numpy": np.__version__,

@@ -20,14 +20,16 @@ The controller sees only what a real robot's controller sees: time, q, qd and me
 
 from __future__ import annotations
 
+import warnings
+import weakref
 from dataclasses import dataclass, field, replace
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from app.errors import InputError, UnknownNameError
-from app.kinematics import ArmKinematics, TaskTarget, cross3, damped_pinv_solve, task_error
+from app.kinematics import SIGMA_MIN, ArmKinematics, TaskTarget, cross3, damped_pinv_solve, task_error
 from app.robot import ARMS, Robot
 
 ExpectedTorque = Literal["posture", "recorded"]
@@ -293,6 +295,30 @@ def build_reference(
     shapes = {a.shape for a in (q_d, qd_d, qdd_d, tau_rec)}
     if shapes != {(n, kin.robot.n_q)}:
         raise InputError(f"reference arrays must all be ({n}, {kin.robot.n_q}), got {shapes}")
+    dt = float(t_s[1] - t_s[0])
+    fast = _fast_model(kin.robot)
+    if fast is not None:  # the loop below, compiled (app.fastpath.reference_rows)
+        fastpath, mt, placements = fast
+        task, wrench, lever = np.empty((n, 36)), np.empty((n, 2, 6)), np.empty((n, 2, 3))
+        q_d, qd_d, tau_rec = (np.ascontiguousarray(a, dtype=float) for a in (q_d, qd_d, tau_rec))
+        if fastpath.reference_rows(mt, placements, q_d, qd_d, tau_rec, SIGMA_MIN, task, wrench, lever):
+            p_absd, R_absd = task[:, 0:3], task[:, 3:12].reshape(n, 3, 3)
+            p_reld, R_reld, v_d = task[:, 12:15], task[:, 15:24].reshape(n, 3, 3), task[:, 24:36]
+            return Reference(dt, t_s, q_d, qd_d, qdd_d, tau_rec, p_absd, R_absd, p_reld, R_reld, v_d, wrench, lever)
+    return _build_reference_rows(kin, dt, t_s, q_d, qd_d, qdd_d, tau_rec)
+
+
+def _build_reference_rows(
+    kin: ArmKinematics,
+    dt: float,
+    t_s: np.ndarray,
+    q_d: np.ndarray,
+    qd_d: np.ndarray,
+    qdd_d: np.ndarray,
+    tau_rec: np.ndarray,
+) -> Reference:
+    """build_reference's tables row by row with the pure functions (the reference of its kernel)."""
+    n = len(t_s)
     p_absd = np.empty((n, 3))
     R_absd = np.empty((n, 3, 3))
     p_reld = np.empty((n, 3))
@@ -310,7 +336,6 @@ def build_reference(
             w = external_wrench(tcp.J, tau_rec[k, sl])  # J^T w = tau_rec
             wrench[k, i] = w
             lever[k, i] = tcp.R.T @ load_lever(w[:3], w[3:])
-    dt = float(t_s[1] - t_s[0])
     return Reference(dt, t_s, q_d, qd_d, qdd_d, tau_rec, p_absd, R_absd, p_reld, R_reld, v_d, wrench, lever)
 
 
@@ -336,7 +361,12 @@ class ControlTerms(NamedTuple):
 
 
 class Controller:
-    """Holds the pinocchio workspace and the reference; ``step`` is one 1 kHz tick."""
+    """Holds the pinocchio workspace and the reference; ``step`` is one 1 kHz tick.
+
+    ``reference_step`` is the tick written with the pure laws above. ``step`` gives the same terms (to
+    floating-point accuracy) from fused compiled kernels (app.fastpath) where numba is available, and
+    falls back to the reference for a tick the kernels do not reproduce (non-finite values).
+    """
 
     def __init__(self, robot: Robot, reference: Reference, config: ControllerConfig | None = None) -> None:
         self.robot = robot
@@ -349,6 +379,17 @@ class Controller:
         self._M_home_diag = np.diag(M).copy()
         self.dt_s = reference.dt_s
         self._accel_alpha = 1.0 - np.exp(-2.0 * np.pi * ACCEL_CUTOFF_HZ * self.dt_s)
+        n_q = robot.n_q
+        # the acceleration filter's state, shared by both paths: [has_prev, qd_prev (n_q), qdd_est (n_q)]
+        self._accel_state = np.zeros(1 + 2 * n_q)
+        self._qd_prev = self._accel_state[1 : 1 + n_q]
+        self._qdd_est = self._accel_state[1 + n_q :]
+        self._n_out = 10 * n_q + 24
+        self._shape = (n_q,)
+        # the terms' places in the flat output (app.fastpath.TERMS_ROWS, then wrench_est and e_task)
+        rows = tuple(slice(i * n_q, (i + 1) * n_q) for i in range(len(_TERMS_ROWS)))
+        self._out_slices = (*rows, slice(10 * n_q, 10 * n_q + 12), slice(10 * n_q + 12, 10 * n_q + 24))
+        self._fast = _FastController.create(self)
         self.reset()
         self.set_config(self.config)
 
@@ -360,24 +401,78 @@ class Controller:
         self._D_q = 2.0 * g.damping_ratio * np.sqrt(g.K_q_nm_per_rad * self._M_home_diag)
         self._K_task = g.K_task()
         self._D_task = g.D_task()
+        if self._fast is not None:
+            self._fast.prepare(self)
 
     def reset(self) -> None:
         """Forget the filter state (call when the plant is reset)."""
-        self._qd_prev: np.ndarray | None = None
-        self._qdd_est = np.zeros(self.robot.n_q)
+        self._accel_state[:] = 0.0
 
     def _estimate_acceleration(self, qd: np.ndarray) -> np.ndarray:
         """First-order low-passed finite difference of qd [rad/s^2] (cut-off ACCEL_CUTOFF_HZ)."""
-        if self._qd_prev is not None:
+        if self._accel_state[0]:
             raw = (qd - self._qd_prev) / self.dt_s
             self._qdd_est += self._accel_alpha * (raw - self._qdd_est)
-        self._qd_prev = qd.copy()
+        self._qd_prev[:] = qd
+        self._accel_state[0] = 1.0
         return self._qdd_est
 
     def step(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray) -> ControlTerms:
         """One control tick: measured state in, every torque term out (limits applied to tau_u)."""
+        if self._fast is None:
+            return self.reference_step(t_s, q, qd, tau_measured)
+        out = np.empty(self._n_out)
+        saturated = self._step_into(t_s, q, qd, tau_measured, out)
+        s_imp, s_dyn, s_exp, s_dtau, s_qd, s_rec, s_biman, s_vft, s_ff, s_u, s_w, s_e = self._out_slices
+        return ControlTerms(
+            out[s_u],
+            out[s_imp],
+            out[s_dyn],
+            out[s_rec],
+            out[s_biman],
+            out[s_vft],
+            out[s_ff],
+            out[s_exp],
+            out[s_dtau],
+            out[s_w].reshape(2, 6),
+            out[s_e],
+            out[s_qd],
+            saturated,
+        )
+
+    def _step_into(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray, out: np.ndarray) -> bool:
+        """One tick with its terms written into out (app.fastpath.TERMS_ROWS layout); returns ``saturated``."""
+        fast = self._fast
+        if fast is not None:
+            try:
+                shape = self._shape
+                fits = q.shape == shape and qd.shape == shape and tau_measured.shape == shape
+            except AttributeError:
+                fits = False
+            if fits:
+                if self.reference is not fast.reference or self.config is not fast.config:
+                    fast.prepare(self)
+                status = fast.tick(t_s, q, qd, tau_measured, *fast.args, out)
+                if 0 <= status < 2:
+                    return status == 1
+                if status == 2:  # a tick the kernels leave to the reference, the filter already updated
+                    c = self._reference_terms(self.reference.row(t_s), q, qd, tau_measured, self._qdd_est)
+                    _write_terms(c, out)
+                    return c.saturated
+        c = self.reference_step(t_s, q, qd, tau_measured)
+        _write_terms(c, out)
+        return c.saturated
+
+    def reference_step(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray) -> ControlTerms:
+        """``step`` written with the pure laws: the reference of the fused kernels."""
+        k = self.reference.row(t_s)
+        return self._reference_terms(k, q, qd, tau_measured, self._estimate_acceleration(qd))
+
+    def _reference_terms(
+        self, k: int, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray, qdd_est: np.ndarray
+    ) -> ControlTerms:
+        """Every term of the tick at reference row k, with the acceleration estimate already updated."""
         robot, ref, sw = self.robot, self.reference, self.config.switches
-        k = ref.row(t_s)
         q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
         pose, J, tcps = self.kin.task(q, check=False)
         rnea = pin.rnea(robot.pin_model, self._pin_data, q, qd, qdd_d)
@@ -393,7 +488,6 @@ class Controller:
 
         # expected link-side torque: the robot's rigid-body dynamics (no rotor inertia) at the measured
         # motion (acceleration from filtered differences of qd) plus the load
-        qdd_est = self._estimate_acceleration(qd)
         tau_expected = pin.rnea(robot.pin_model, self._pin_data, q, qd, qdd_est) - robot.armature * qdd_est
         if self.config.expected_torque == "posture":
             for i, (tcp, sl) in enumerate(zip(tcps, self._slices, strict=True)):
@@ -418,6 +512,140 @@ class Controller:
         return ControlTerms(
             tau_u, tau_imp, f_dyn, tau_rec, tau_biman, tau_vft, tau_ff, tau_expected, dtau, wrench, e, q_d, saturated
         )
+
+
+def _write_terms(c: ControlTerms, out: np.ndarray) -> None:
+    """Copy a tick's terms into the flat layout of app.fastpath (TERMS_ROWS, then wrench_est, e_task)."""
+    n = len(c.tau_u)
+    for i, name in enumerate(_TERMS_ROWS):
+        out[i * n : (i + 1) * n] = getattr(c, name)
+    out[10 * n : 10 * n + 12] = c.wrench_est.ravel()
+    out[10 * n + 12 : 10 * n + 24] = c.e_task
+
+
+#: The flat terms layout (must equal app.fastpath.TERMS_ROWS; a test checks it).
+_TERMS_ROWS = (
+    "tau_impedance",
+    "f_dyn",
+    "tau_expected",
+    "dtau",
+    "q_d",
+    "tau_rec",
+    "tau_biman",
+    "tau_vft",
+    "tau_ff",
+    "tau_u",
+)
+
+#: Packed reference tables by reference (the same CMP is run by many episodes); a few are kept.
+_TABLES: dict[int, tuple[Reference, np.ndarray]] = {}
+
+
+class _FastController:
+    """The compiled tick's tables: the model, the packed reference and the parameters (app.fastpath)."""
+
+    @staticmethod
+    def create(controller: Controller) -> _FastController | None:
+        """The fast path for this controller, or None where it does not apply (see _fast_model)."""
+        fast = _fast_model(controller.robot)
+        return None if fast is None else _FastController(*fast)
+
+    def __init__(self, fastpath: Any, mt: np.ndarray, placements: np.ndarray) -> None:
+        self.fastpath = fastpath
+        self.tick = fastpath.controller_tick
+        self.mt = mt
+        self.placements = placements
+        self.reference: Reference | None = None
+        self.config: ControllerConfig | None = None
+        self.table = np.zeros((1, 1))
+        self.par = np.zeros(1)
+        self.args: tuple[np.ndarray, ...] = ()
+
+    def prepare(self, c: Controller) -> None:
+        """Pack the reference and the parameters (on a new reference or configuration)."""
+        ref = c.reference
+        cached = _TABLES.get(id(ref))
+        if cached is None or cached[0] is not ref:
+            if len(_TABLES) >= 4:
+                _TABLES.pop(next(iter(_TABLES)))
+            cached = (ref, self.fastpath.reference_table(ref))
+            _TABLES[id(ref)] = cached
+        self.table = cached[1]
+        cfg, robot = c.config, c.robot
+        self.par = self.fastpath.controller_params(
+            robot.n_q,
+            c._K_q,
+            c._accel_alpha,
+            c.dt_s,
+            ref.dt_s,
+            tuple(cfg.switches),
+            cfg.expected_torque == "posture",
+            cfg.vft_translation == "force",
+            robot.config.redundant,
+            cfg.K_s1,
+            (SIGMA_MIN, DISPLACEMENT_SIGMA_MIN_M, DISPLACEMENT_GAIN_MAX),
+            c._D_q,
+            robot.damping,
+            robot.armature,
+            robot.tau_max_nm,
+            c._K_task,
+            c._D_task,
+            self.placements,
+        )
+        self.reference, self.config = ref, cfg
+        self.args = (self.mt, self.table, self.par, c._accel_state)
+
+
+#: Per robot: (app.fastpath, its model table, the TCP placements), or None where the kernels do not apply.
+_FAST_MODELS: weakref.WeakKeyDictionary[Robot, tuple[Any, np.ndarray, np.ndarray] | None] = weakref.WeakKeyDictionary()
+
+
+def _fast_model(robot: Robot) -> tuple[Any, np.ndarray, np.ndarray] | None:
+    """The compiled kernels' view of the controller's model, or None where they do not apply: numba
+    missing or switched off, or a model they do not reproduce (checked against pinocchio here)."""
+    if robot in _FAST_MODELS:
+        return _FAST_MODELS[robot]
+    from app import fastpath
+
+    result = None
+    if fastpath.AVAILABLE:
+        model = robot.pin_model
+        joints: list[int] = []
+        placements: list[np.ndarray] = []
+        for arm in ARMS:
+            sl = robot.arm_slice(arm)
+            frame = model.frames[robot.tcp_frame_id[arm]]
+            chain = list(model.supports[frame.parentJoint])[1:]
+            if [model.joints[s].idx_v for s in chain] != list(range(sl.start, sl.stop)):
+                joints = []  # the kernels assume each TCP moves with exactly its arm's joints
+                break
+            joints.append(frame.parentJoint)
+            placements += [frame.placement.rotation.reshape(9), frame.placement.translation]
+        mt = fastpath.model_table(model, (joints[0], joints[1])) if joints else None
+        if mt is not None and _same_dynamics(fastpath, mt, robot):
+            result = (fastpath, mt, np.concatenate(placements))
+        else:
+            warnings.warn("the compiled tick does not reproduce this model: running the reference", stacklevel=3)
+    _FAST_MODELS[robot] = result
+    return result
+
+
+def _same_dynamics(fastpath: Any, mt: np.ndarray, robot: Robot) -> bool:
+    """Whether the compiled kinematics and dynamics give pinocchio's joint Jacobian and rnea at a random state."""
+    rng = np.random.default_rng(0)
+    n = robot.n_q
+    q = robot.q_home + rng.uniform(-0.5, 0.5, n)
+    qd, qdd_a, qdd_b = rng.normal(size=(3, n))
+    nj = mt.shape[0]
+    oR, op, Jw = np.empty((nj, 3, 3)), np.empty((nj, 3)), np.empty((6, n))
+    tau_a, tau_b = np.empty(n), np.empty(n)
+    fastpath.rigid_body(mt, q, qd, qdd_a, qdd_b, oR, op, Jw, tau_a, tau_b)
+    model, data = robot.pin_model, robot.pin_model.createData()
+    ok = np.allclose(tau_a, pin.rnea(model, data, q, qd, qdd_a), rtol=0.0, atol=1e-9)
+    ok = ok and np.allclose(tau_b, pin.rnea(model, data, q, qd, qdd_b), rtol=0.0, atol=1e-9)
+    pin.computeJointJacobians(model, data, q)
+    ok = ok and np.allclose(Jw, data.J, rtol=0.0, atol=1e-12)
+    return bool(ok)
 
 
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:

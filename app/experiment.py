@@ -96,7 +96,12 @@ def run_episode(
     sensor: SensorConfig | None = None,
     duration_s: float | None = None,
 ) -> Episode:
-    """Run the task once with one variant (and optionally a push), recording every tick."""
+    """Run the task once with one variant (and optionally a push), recording every tick.
+
+    Each tick the controller writes all its terms into one row of a table, and the plant its
+    measurement into one buffer the controller reads next (the internal ``_step_into`` of each); the
+    Episode's arrays are cut from the table at the end.
+    """
     config = config.with_variant(variant)
     controller = Controller(robot, reference, config)
     plant = Plant(robot, sensor)
@@ -104,40 +109,63 @@ def run_episode(
     n = round((duration_s or reference.duration_s) / plant.dt_s)
     nq = robot.n_q
     t = np.empty(n)
-    e = np.zeros((n, 12))
-    push_n = np.zeros((n, 2, 3))
-    wrench = np.zeros((n, 2, 6))
+    rows = np.zeros((n, controller._n_out))  # the terms of every tick (app.fastpath.TERMS_ROWS, wrench, e)
+    measured = np.zeros((n, 3 * nq))  # the measurement each tick started from: q, qd, tau_measured
     tcp = np.zeros((n, 2, 3))
-    terms = np.zeros((n, 5, nq))
-    q, q_d = np.zeros((n, nq)), np.zeros((n, nq))
+    magnitude = np.zeros(n)
+    now = np.concatenate((meas.q, meas.qd, meas.tau_measured))
+    q_now, qd_now, tau_now = now[:nq], now[nq : 2 * nq], now[2 * nq :]
+    s_u = controller._out_slices[9]
+    sites = [robot.tcp_site_id[a] for a in ARMS]
+    site_xpos = plant.data.site_xpos
+    all_sites = sites == list(range(len(site_xpos)))  # then the rows are the TCPs, in order
     arm_index = ARMS.index(push.arm) if push is not None else 0
     unit = push.unit() if push is not None else np.zeros(3)
-    diverged, saturated = False, 0
+    qd_limit = 3.0 * robot.qd_max_rad_s.max()
+    diverged, saturated, pushing = False, 0, False
+    data = plant.data
     wall0 = time.perf_counter()
     k = 0
     try:
         for k in range(n):
-            c = controller.step(meas.t_s, meas.q, meas.qd, meas.tau_measured)
-            f = unit * push.magnitude_n(meas.t_s) if push is not None else None
-            if f is not None:
-                plant.set_push(push.arm, f)  # type: ignore[union-attr]
-                push_n[k, arm_index] = f
-            t[k] = meas.t_s
-            e[k], wrench[k], q[k], q_d[k] = c.e_task, c.wrench_est, meas.q, c.q_d
-            terms[k] = (c.tau_rec, c.tau_biman, c.tau_vft, c.tau_ff, c.tau_u)
-            tcp_now = plant.tcp_positions_m()
-            tcp[k] = (tcp_now["left"], tcp_now["right"])
-            saturated += c.saturated
-            meas = plant.step(c.tau_u)
-            if np.abs(meas.qd).max() > 3.0 * robot.qd_max_rad_s.max():
-                raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
+            t_k = data.time
+            row = rows[k]
+            saturated += controller._step_into(t_k, q_now, qd_now, tau_now, row)
+            if push is not None:
+                s = (t_k - push.start_s) / push.duration_s
+                m = push.magnitude_n(t_k) if 0.0 < s < 1.0 else 0.0
+                if m != 0.0 or pushing:  # outside the bump the force stays zero: no call needed
+                    plant.set_push(push.arm, unit * m)
+                    pushing = m != 0.0
+                magnitude[k] = m
+            t[k] = t_k
+            measured[k] = now
+            tcp[k] = site_xpos if all_sites else site_xpos[sites]
+            top = plant._step_into(row[s_u], now)
+            if top > qd_limit:
+                raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {data.time:.3f} s")
         k = n
     except DivergenceError:
         diverged = True
     wall = time.perf_counter() - wall0
-    sl = slice(0, k)
+    rows, measured = rows[:k], measured[:k]
+    push_n = np.zeros((k, 2, 3))
+    if push is not None:
+        push_n[:, arm_index] = magnitude[:k, None] * unit
+    w = 10 * nq
     return Episode(
-        variant, t[sl], e[sl], push_n[sl], wrench[sl], tcp[sl], terms[sl], q[sl], q_d[sl], diverged, saturated, wall
+        variant,
+        t[:k],
+        rows[:, w + 12 : w + 24].copy(),
+        push_n,
+        rows[:, w : w + 12].reshape(k, 2, 6).copy(),
+        tcp[:k],
+        rows[:, 5 * nq : 10 * nq].reshape(k, 5, nq).copy(),  # tau_rec, tau_biman, tau_vft, tau_ff, tau_u
+        measured[:, :nq].copy(),
+        rows[:, 4 * nq : 5 * nq].copy(),
+        diverged,
+        saturated,
+        wall,
     )
 
 

@@ -171,7 +171,11 @@ def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
     return v
 
 
-def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = 0.02) -> Vec:
+#: The default singular value below which damped_pinv_solve damps [J units].
+SIGMA_MIN = 0.02
+
+
+def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     """x = J^+ b with damped least squares near singularities.
 
     The damping lambda^2 grows smoothly from 0 as the smallest singular value of J falls below

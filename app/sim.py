@@ -14,8 +14,9 @@ integration), so it is one tick old, as a sampled sensor would be.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -93,7 +94,11 @@ def push_wrench_at_com(force_world_n: np.ndarray, point_world_m: np.ndarray, com
 
 
 class Plant:
-    """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time."""
+    """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time.
+
+    ``step`` runs its arithmetic (pushes, sensors, checks) in compiled kernels (app.fastpath) where
+    numba is available; ``_step_reference`` is the same step written with numpy, the kernels' reference.
+    """
 
     def __init__(self, robot: Robot, sensor: SensorConfig | None = None) -> None:
         self.robot = robot
@@ -107,11 +112,13 @@ class Plant:
         self._tree_roots = m.body_rootid[self._child_bodies]
         self._qpos_adr = m.jnt_qposadr[self._joint_ids]
         self._dof_adr = robot.dof_ids
-        self._push_force_n = {a: np.zeros(3) for a in ARMS}
-        self._push_point_local_m = {a: np.zeros(3) for a in ARMS}
+        self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
+        # per arm: the push force [N] (world) and its point [m] (flange frame)
+        self._push = np.zeros((len(ARMS), 6))
         self._rng = np.random.default_rng(self.sensor.seed)
         self._tau_filtered: np.ndarray | None = None
         self._tau_last = np.zeros(robot.n_q)
+        self._fast = _FastPlant.create(self)
         self.reset()
 
     # -- state -------------------------------------------------------------------------------------
@@ -146,36 +153,41 @@ class Plant:
 
         Non-finite forces are refused; forces above MAX_PUSH_N are refused too (the caller clamps).
         """
-        arm = check_arm(arm)
+        i = ARMS.index(check_arm(arm))
         f = np.asarray(force_world_n, dtype=float)
-        if f.shape != (3,) or not np.all(np.isfinite(f)):
+        if f.shape != (3,):
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
-        if np.linalg.norm(f) > MAX_PUSH_N:
+        fx, fy, fz = f.tolist()
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+            raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
+        # clear of the limit the squared sum decides; near it, the norm as the message states it
+        if fx * fx + fy * fy + fz * fz > _NEAR_MAX_PUSH_SQ and np.linalg.norm(f) > MAX_PUSH_N:
             raise InputError(f"push force {np.linalg.norm(f):.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        p = np.zeros(3) if point_local_m is None else np.asarray(point_local_m, dtype=float)
+        if point_local_m is None:
+            self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+            return
+        p = np.asarray(point_local_m, dtype=float)
         if p.shape != (3,) or not np.all(np.isfinite(p)) or np.linalg.norm(p) > 0.5:
             raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
-        self._push_force_n[arm] = f.copy()
-        self._push_point_local_m[arm] = p.copy()
+        self._push[i, :3] = f
+        self._push[i, 3:] = p
 
     def clear_pushes(self) -> None:
-        for a in ARMS:
-            self._push_force_n[a][:] = 0.0
+        self._push[:, :3] = 0.0
         self.data.xfrc_applied[:] = 0.0
 
     def push_force_n(self, arm: str) -> np.ndarray:
         """The force currently applied to an arm [N], world frame."""
-        return self._push_force_n[check_arm(arm)].copy()
+        return self._push[ARMS.index(check_arm(arm)), :3].copy()
 
     def _apply_pushes(self) -> None:
         d = self.data
-        for a in ARMS:
-            body = self.robot.flange_body_id[a]
-            f = self._push_force_n[a]
+        for body, push in zip(self._flange_bodies, self._push, strict=True):
+            f = push[:3]
             if not f.any():
                 d.xfrc_applied[body] = 0.0
                 continue
-            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ self._push_point_local_m[a]
+            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:]
             d.xfrc_applied[body] = push_wrench_at_com(f, point, d.xipos[body])
 
     # -- stepping ----------------------------------------------------------------------------------
@@ -185,6 +197,41 @@ class Plant:
         Raises:
             DivergenceError: the state became non-finite or MuJoCo reported an instability.
         """
+        if self._fast is None:
+            return self._step_reference(tau_u)
+        out = np.empty(self._fast.out_size)
+        self._step_into(tau_u, out)
+        s_q, s_qd, s_tau = self._fast.out_slices
+        return Measurement(self.data.time, out[s_q], out[s_qd], out[s_tau])
+
+    def _step_into(self, tau_u: np.ndarray, out: np.ndarray) -> float:
+        """``step`` with the measurement [q, qd, tau_measured] written into out; returns max |qd|."""
+        fast = self._fast
+        if fast is None or type(tau_u) is not np.ndarray or tau_u.shape != fast.ctrl_shape:
+            meas = self._step_reference(tau_u)
+            n = self.robot.n_q
+            out[:n], out[n : 2 * n], out[2 * n :] = meas.q, meas.qd, meas.tau_measured
+            return float(np.abs(meas.qd).max())
+        fp, model, d = fast.fastpath, self.model, self.data
+        if not fp.plant_pre(tau_u, *fast.pre_args):
+            raise DivergenceError(f"non-finite torque command at t = {d.time:.3f} s")
+        mujoco.mj_forward(model, d)
+        mujoco.mj_rnePostConstraint(model, d)
+        mujoco.mj_implicit(model, d)
+        if fast.filtered:
+            top = fp.plant_post(*fast.post_args, fast.tau_raw, out)
+        else:
+            top = fp.plant_post(*fast.post_args, self._tau_last, out)
+        if top < 0.0:
+            raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s")
+        if fast.filtered:
+            s_tau = fast.out_slices[2]
+            self._tau_last = self._filter(out[s_tau].copy())
+            out[s_tau] = self._tau_last
+        return top
+
+    def _step_reference(self, tau_u: np.ndarray) -> Measurement:
+        """``step`` written with numpy: the reference of the compiled kernels."""
         d = self.data
         if not np.all(np.isfinite(tau_u)):
             raise DivergenceError(f"non-finite torque command at t = {d.time:.3f} s")
@@ -222,3 +269,47 @@ class Plant:
     # -- read-outs for logs and the scene (not for the controller) -----------------------------------
     def tcp_positions_m(self) -> dict[str, np.ndarray]:
         return {a: self.data.site_xpos[self.robot.tcp_site_id[a]].copy() for a in ARMS}
+
+
+#: Below this squared magnitude [N^2] a push is within MAX_PUSH_N whatever the rounding of its norm.
+_NEAR_MAX_PUSH_SQ = (MAX_PUSH_N * (1.0 - 1e-9)) ** 2
+
+
+class _FastPlant:
+    """The views into MjData and the index tables the compiled step reads (see app.fastpath)."""
+
+    @staticmethod
+    def create(plant: Plant) -> _FastPlant | None:
+        from app import fastpath
+
+        return _FastPlant(plant, fastpath) if fastpath.AVAILABLE else None
+
+    def __init__(self, plant: Plant, fastpath: Any) -> None:
+        d = plant.data
+        self.fastpath = fastpath
+        # MjData's arrays are allocated once: these views stay valid for the plant's life
+        self.ctrl, self.xfrc, self.xpos, self.xmat, self.xipos = d.ctrl, d.xfrc_applied, d.xpos, d.xmat, d.xipos
+        self.xaxis, self.xanchor, self.cfrc_int, self.subtree_com = d.xaxis, d.xanchor, d.cfrc_int, d.subtree_com
+        self.qpos, self.qvel = d.qpos, d.qvel
+        self.warn = d.warning.number
+        self.ctrl_shape = d.ctrl.shape
+        self.idx = np.array(
+            [plant._joint_ids, plant._child_bodies, plant._tree_roots, plant._qpos_adr, plant._dof_adr], dtype=np.int64
+        )
+        self.bodies = np.array([*plant._flange_bodies, *(int(w) for w in _INSTABILITY_WARNINGS)], dtype=np.int64)
+        self.state = np.zeros(1)  # the warning count before the step
+        s = plant.sensor
+        self.filtered = s.noise_std_nm > 0.0 or s.cutoff_hz > 0.0
+        n = plant.robot.n_q
+        self.tau_raw = np.zeros(n)
+        self.out_size = 3 * n
+        self.out_slices = (slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n))
+        # the kernels' arguments after the torque command (plant_pre) and before the outputs (plant_post)
+        self.pre_args: tuple[np.ndarray, ...] = (
+            *(self.ctrl, self.xfrc, self.xpos, self.xmat, self.xipos),
+            *(plant._push, self.bodies, self.warn, self.state),
+        )
+        self.post_args: tuple[np.ndarray, ...] = (
+            *(self.xaxis, self.xanchor, self.cfrc_int, self.subtree_com, self.qpos, self.qvel),
+            *(self.idx, self.bodies, self.warn, self.state),
+        )

@@ -46,10 +46,13 @@ def _child(cmp_path: str, runs_folder: str, load_kg: float, redundant: bool, com
     session = LiveSession(robot, cmp, RunStore(Path(runs_folder)))
     session.start()
     out.put(("ready", None))
+    parent = mp.parent_process()
     sent_events = 0
     n = 0
     try:
         while True:
+            if parent is not None and not parent.is_alive():
+                return  # the server died (even by SIGKILL): do not outlive it
             deadline = time.monotonic() + PUBLISH_S
             while (left := deadline - time.monotonic()) > 0:
                 try:
