@@ -233,6 +233,7 @@ class LiveSession:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._handles: dict[tuple[str, str], np.ndarray] = {}
+        self._forces_on = False
         self._scripted: tuple[PushProfile, float] | None = None  # (profile, start in sim time)
         self._paused = False
         self._playing = True
@@ -349,7 +350,7 @@ class LiveSession:
             if np.abs(meas.qd).max() < 0.05:
                 self._safety_stop = False
                 self.event("resumed", "joint speeds back to rest; control resumed")
-        elif np.any(np.abs(meas.qd) > robot.qd_max_rad_s):
+        elif (np.abs(meas.qd) > robot.qd_max_rad_s).any():
             self._safety_stop = True
             joint = robot.joint_names[int(np.argmax(np.abs(meas.qd) / robot.qd_max_rad_s))]
             self.event("safety_stop", f"velocity limit exceeded at {joint}: gravity compensation and damping")
@@ -428,6 +429,12 @@ class LiveSession:
 
     def _apply_forces(self) -> None:
         t = self.plant.t_s
+        if not self._handles and self._scripted is None:
+            if self._forces_on:  # the last force was just released
+                self.plant.clear_pushes()
+                self._forces_on = False
+            return  # nobody pushes: nothing to compute (the usual case, every tick)
+        self._forces_on = True
         for arm in ARMS:
             total = np.zeros(3)
             for (_, a), f in self._handles.items():
