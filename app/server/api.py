@@ -984,6 +984,10 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
             return RecordingResponse(run_id=None, recording=False, meta=None)
         submit(s, StopRecording())
         wait_for(s, lambda snap: snap.recording != run_id)
+        # the loop hands the file to its writer thread; answer once the writer has completed it
+        deadline = time.monotonic() + APPLY_TIMEOUT_S
+        while time.monotonic() < deadline and not state.runs.meta(run_id).get("stopped_utc"):
+            time.sleep(0.005)
         meta = run_meta(run_id)
         return RecordingResponse(run_id=run_id, recording=s.snapshot().recording == run_id, meta=meta)
 

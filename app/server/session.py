@@ -280,10 +280,25 @@ class LiveSession:
         """Start the loop thread. The interpreter's GIL switch interval is lowered to 0.5 ms (from 5 ms)
         so the 1 kHz thread gets the interpreter back within its tick while the web threads are busy."""
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        if self._tick == 0:
+            self.warm_up()
         if self._thread is None:
             self._stop.clear()
             self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
             self._thread.start()
+
+    def warm_up(self) -> None:
+        """Run two ticks and reset, so the first real tick pays no one-off cost (numba loads or compiles
+        its kernels here: seconds on a machine with an empty cache). Nothing of it stays visible."""
+        self.tick()
+        self.tick()
+        self._reset()
+        self._tick = 0
+        self.events.clear()
+        with self._lock:
+            for series in self._history.values():
+                series.clear()
+        self._publish(force=True)
 
     def stop(self) -> None:
         self._stop.set()
