@@ -21,7 +21,7 @@ from typing import Any
 from app.errors import InputError
 from app.robot import Robot, RobotConfig
 from app.server.runlog import RunStore
-from app.server.session import Command, Snapshot, metrics_of
+from app.server.session import Command, SequencedSender, Snapshot, metrics_of
 
 PUBLISH_S = 1.0 / 60.0
 HISTORY_EVERY = 6  # publications (10 Hz)
@@ -117,8 +117,7 @@ class SessionProcess:
         self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=200)
         self.stats = _Stats()
         self._history_joint = 0
-        self._submit_lock = threading.Lock()
-        self._submitted = 0
+        self._sender = SequencedSender(self._commands)
         self._reader: threading.Thread | None = None
         self._ready = threading.Event()
         self._stopped = threading.Event()
@@ -174,13 +173,7 @@ class SessionProcess:
     # -- the LiveSession interface -----------------------------------------------------------------
     def submit(self, command: Command) -> int:
         """Forward a command to the child; returns its sequence number (see LiveSession.submit)."""
-        with self._submit_lock:
-            try:
-                self._commands.put_nowait(command)
-            except queue.Full:
-                raise InputError("the command queue is full; try again") from None
-            self._submitted += 1
-            return self._submitted
+        return self._sender.send(command)
 
     def snapshot(self) -> Snapshot:
         if self._snapshot is None:

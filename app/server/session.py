@@ -124,6 +124,28 @@ Command = (
 )
 
 
+class SequencedSender:
+    """Puts commands on a queue (threading or multiprocessing) and numbers them, thread-safely.
+
+    The number is what LiveSession.submit returns: the command has taken effect once a snapshot's
+    ``commands_applied`` reaches it.
+    """
+
+    def __init__(self, target: Any) -> None:
+        self.target = target
+        self._lock = threading.Lock()
+        self._count = 0
+
+    def send(self, command: Any) -> int:
+        with self._lock:
+            try:
+                self.target.put_nowait(command)
+            except queue.Full:
+                raise InputError("the command queue is full; try again") from None
+            self._count += 1
+            return self._count
+
+
 def clamp_force(force_n: np.ndarray, limit_n: float) -> np.ndarray:
     """Scale a force down to at most limit_n [N]; non-finite forces are refused with InputError."""
     f = np.asarray(force_n, dtype=float)
@@ -226,8 +248,7 @@ class LiveSession:
         self.controller = Controller(robot, self.reference, config or ControllerConfig())
         self._pin_data = robot.pin_model.createData()
         self._commands: queue.Queue[Command] = queue.Queue(maxsize=10_000)
-        self._submit_lock = threading.Lock()
-        self._submitted = 0
+        self._sender = SequencedSender(self._commands)
         self._applied = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -261,13 +282,7 @@ class LiveSession:
         Returns:
             Its sequence number: once ``snapshot().commands_applied`` reaches it, it has taken effect.
         """
-        with self._submit_lock:
-            try:
-                self._commands.put_nowait(command)
-            except queue.Full:
-                raise InputError("the command queue is full; try again") from None
-            self._submitted += 1
-            return self._submitted
+        return self._sender.send(command)
 
     def snapshot(self) -> Snapshot:
         return self._snapshot
