@@ -29,18 +29,13 @@ import numpy as np
 import pytest
 
 from app.cli import main as cli_main
+from app.loadtest import free_port
 from app.robot import Robot
 from app.server.session import log_columns
 
 REPO = Path(__file__).resolve().parent.parent
 START_TIMEOUT_S = 90.0
 PEAK_N = 20.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass

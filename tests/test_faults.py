@@ -6,7 +6,6 @@ import csv
 import io
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 
 from app.errors import DivergenceError
+from app.loadtest import free_port
 from app.server.runlog import RunStore
 from app.server.session import LiveSession, SetHandleForce, log_columns
 from app.server.state import ServerState
@@ -85,12 +85,6 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
     while session.snapshot().applied_n[0].any():
         assert time.monotonic() - t0 < 0.1, "the force outlived the client by 100 ms"
         time.sleep(0.001)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -21,6 +21,7 @@ from app.controller import Reference
 from app.errors import InputError
 from app.experiment import reference_from_cmp
 from app.learning import load_or_learn
+from app.loadtest import free_port
 from app.robot import Robot
 from app.server.runlog import RunStore
 from app.server.scene import (
@@ -81,12 +82,6 @@ def sent(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> list[Command]
 
     monkeypatch.setattr(session, "submit", record)
     return log
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
