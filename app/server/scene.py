@@ -544,7 +544,7 @@ class SceneServer:
     # -- building ----------------------------------------------------------------------------------
     def _build_status(self) -> None:
         gui = self.server.gui
-        gui.configure_theme(control_width="large")
+        gui.configure_theme(control_layout="collapsible", control_width="medium", show_share_button=False)
         self.gui_status = gui.add_markdown(self._status_text(), order=0)
         self.gui_progress = gui.add_progress_bar(100 * self._state.learning_progress, animated=True, order=1)
 
