@@ -544,6 +544,29 @@ def mat3_tn(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 @_njit
+def relative_and_absolute_rotation(R1: np.ndarray, R2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """kinematics.relative_rotation and absolute_rotation: R_12 = R_1^T R_2, R_abs = R_1 exp(log(R_12) / 2)."""
+    R12 = mat3_tn(R1, R2)
+    h = log3(R12)
+    for i in range(3):
+        h[i] = 0.5 * h[i]
+    return R12, mat3(R1, exp3(h))
+
+
+@_njit
+def add_task_jacobian_times(J: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """out (12,) += J_task x for J_task = [J_1/2, J_2/2; -J_1, J_2] (kinematics.task_jacobian), J (2, 6, n)."""
+    n = J.shape[2]
+    for i in range(2):
+        sign = -1.0 if i == 0 else 1.0
+        for r in range(6):
+            for c in range(n):
+                a = J[i, r, c] * x[i * n + c]
+                out[r] += 0.5 * a
+                out[6 + r] += sign * a
+
+
+@_njit
 def vee_error(Rd: np.ndarray, R: np.ndarray, out: np.ndarray) -> None:
     """kinematics.orientation_error(R, Rd): vee(M - M^T) / 2 with M = Rd R^T, into out (3,)."""
     M = np.empty((3, 3))
@@ -630,12 +653,7 @@ def reference_rows(
     for k in range(N):
         rigid_body(mt, q_d[k], zero, zero, zero, oR, op, Jw, tau, tau)
         tcp_frames(Jw, oR[j1], op[j1], oR[j2], op[j2], placements, Rs, ps, J)
-        R1 = Rs[0]
-        R12 = mat3_tn(R1, Rs[1])
-        h = log3(R12)
-        for i in range(3):
-            h[i] = 0.5 * h[i]
-        R_abs = mat3(R1, exp3(h))
+        R12, R_abs = relative_and_absolute_rotation(Rs[0], Rs[1])
         row = task[k]
         for r in range(3):
             row[r] = 0.5 * (ps[0, r] + ps[1, r])
@@ -651,13 +669,7 @@ def reference_rows(
         # v_d = J qd_d with J = [J_1/2, J_2/2; -J_1, J_2]
         for r in range(12):
             row[24 + r] = 0.0
-        for i in range(2):
-            sign = -1.0 if i == 0 else 1.0
-            for r in range(6):
-                for c in range(n):
-                    a = J[i, r, c] * qd_d[k, i * n + c]
-                    row[24 + r] += 0.5 * a
-                    row[30 + r] += sign * a
+        add_task_jacobian_times(J, qd_d[k], row[24:36])
         for i in range(2):
             if not damped_pinv_solve(J[i].T.copy(), tau_rec[k, i * n : (i + 1) * n], sigma_min, x):
                 return False
@@ -748,11 +760,7 @@ def controller_step(
     R1 = Rs[0]
 
     # task pose (kinematics.task_pose): R_abs = R_1 exp(log(R_1^T R_2) / 2), R_rel = R_1^T R_2
-    R12 = mat3_tn(R1, Rs[1])
-    h = log3(R12)
-    for i in range(3):
-        h[i] = 0.5 * h[i]
-    R_abs = mat3(R1, exp3(h))
+    R12, R_abs = relative_and_absolute_rotation(R1, Rs[1])
 
     # task error (kinematics.task_error)
     R_d = np.empty((3, 3))
@@ -785,13 +793,7 @@ def controller_step(
     # tau_biman = J^T (K_task e + D_task (v_d - J qd)) with J = [J_1/2, J_2/2; -J_1, J_2]
     if par[P_SW_BIMAN] != 0.0:
         Jqd = np.zeros(12)
-        for i in range(2):
-            sign = -1.0 if i == 0 else 1.0
-            for r in range(6):
-                for c in range(n):
-                    a = J[i, r, c] * qd[i * n + c]
-                    Jqd[r] += 0.5 * a
-                    Jqd[6 + r] += sign * a
+        add_task_jacobian_times(J, qd, Jqd)
         w = np.empty(12)
         for r in range(12):
             w[r] = par[o_kt + r] * out[o_e + r] + par[o_kt + 12 + r] * (table[k, o + 24 + r] - Jqd[r])
