@@ -27,6 +27,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from serving import serve_command, stop_server
 
 from app.cli import main as cli_main
 from app.loadtest import free_port
@@ -52,11 +53,6 @@ class Server:
 
     def log_text(self) -> str:
         return self.log.read_text(errors="replace")
-
-
-def serve_command(port: int, viser_port: int, data: Path) -> list[str]:
-    ports = ["--port", str(port), "--viser-port", str(viser_port)]
-    return [sys.executable, "-m", "app", "serve", *ports, "--data", str(data)]
 
 
 @pytest.fixture(scope="module")
@@ -88,13 +84,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         yield srv
     finally:
         client.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_server(proc)
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -21,6 +19,7 @@ from typing import TYPE_CHECKING
 
 import httpx
 import pytest
+from serving import serve_command, stop_server
 
 from app.loadtest import free_port
 
@@ -70,10 +69,13 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     if STORED_CMP.is_file():
         shutil.copy(STORED_CMP, data / STORED_CMP.name)
     port, viser_port = free_port(), free_port()
-    cmd = [sys.executable, "-m", "app", "serve", "--port", str(port), "--viser-port", str(viser_port)]
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [*cmd, "--data", str(data)], cwd=REPO, stdout=out, stderr=out, env={**os.environ, "PYTHONUNBUFFERED": "1"}
+            serve_command(port, viser_port, data),
+            cwd=REPO,
+            stdout=out,
+            stderr=out,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )
     base = f"http://127.0.0.1:{port}"
     client = httpx.Client(base_url=base, timeout=10.0)
@@ -93,13 +95,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         yield Server(proc, client, base, health["viser_port"], log)
     finally:
         client.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_server(proc)
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,13 @@ import io
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from serving import serve_command
 
 from app.errors import DivergenceError
 from app.loadtest import free_port
@@ -94,18 +94,7 @@ def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:
     data.mkdir()
     short_cmp[0].save(data / cmp_filename(2.5, False))  # no learning at start-up
     port, viser_port = free_port(), free_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "app",
-        "serve",
-        "--port",
-        str(port),
-        "--viser-port",
-        str(viser_port),
-        "--data",
-        str(data),
-    ]
+    cmd = serve_command(port, viser_port, data)
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5.0)
