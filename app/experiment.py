@@ -9,7 +9,7 @@ measured joint torques) plus what only a simulation knows: the true applied forc
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -167,13 +167,6 @@ def run_episode(
         saturated,
         wall,
     )
-
-
-@dataclass(frozen=True)
-class ExperimentResult:
-    """The metrics of one variant: Table I's and the rest (see metrics())."""
-
-    values: dict[str, Any] = field(default_factory=dict)
 
 
 def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[str, Any]:

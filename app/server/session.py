@@ -30,7 +30,7 @@ from app.controller import (
 )
 from app.errors import DivergenceError, InputError
 from app.experiment import PushProfile, reference_from_cmp
-from app.kinematics import task_pose
+from app.kinematics import absolute_position, absolute_rotation
 from app.robot import ARMS, Robot, check_arm
 from app.server.runlog import RunRecorder, RunStore
 from app.sim import MAX_PUSH_N, Plant, SensorConfig
@@ -530,9 +530,6 @@ class LiveSession:
         zeros = np.zeros(n_q)
         tcp = np.array([d.site_xpos[self.robot.tcp_site_id[a]] for a in ARMS])
         tcp_R = [d.site_xmat[self.robot.tcp_site_id[a]].reshape(3, 3) for a in ARMS]
-        from app.kinematics import TcpState
-
-        pose = task_pose(TcpState(tcp[0], tcp_R[0], np.zeros((6, 1))), TcpState(tcp[1], tcp_R[1], np.zeros((6, 1))))
         k = self.reference.row(self._traj_t)
         e = terms.e_task if terms is not None else np.zeros(12)
         return Snapshot(
@@ -549,7 +546,7 @@ class LiveSession:
             tcp_m=tcp,
             applied_n=np.array([self.plant.push_force_n(a) for a in ARMS]),
             estimated_n=terms.wrench_est[:, :3].copy() if terms is not None else np.zeros((2, 3)),
-            abs_pose=(pose.p_abs, pose.R_abs),
+            abs_pose=(absolute_position(tcp[0], tcp[1]), absolute_rotation(tcp_R[0], tcp_R[1])),
             abs_pose_d=(self.reference.p_absd[k].copy(), self.reference.R_absd[k].copy()),
             e_abs_m=float(np.linalg.norm(e[0:3])),
             e_rel_m=float(np.linalg.norm(e[6:9])),
