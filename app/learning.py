@@ -131,13 +131,11 @@ def stiff_execution(
     n = len(q_table)
     integral = np.zeros(robot.n_q)
     rec_q, rec_qd, rec_tau = np.empty((n, robot.n_q)), np.empty((n, robot.n_q)), np.empty((n, robot.n_q))
+    at_rest = np.zeros(robot.n_q)
     for k in range(-n_settle, n):
-        i = max(k, 0)
-        q_d, qd_d, qdd_d = (
-            q_table[i],
-            qd_table[i] if k >= 0 else 0 * qd_table[0],
-            qdd_table[i] if k >= 0 else 0 * qdd_table[0],
-        )
+        # settling (k < 0): hold the start posture at rest; then follow the tables
+        q_d = q_table[max(k, 0)]
+        qd_d, qdd_d = (qd_table[k], qdd_table[k]) if k >= 0 else (at_rest, at_rest)
         err = q_d - meas.q
         integral += err * plant.dt_s
         tau = (
