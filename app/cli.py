@@ -1,4 +1,4 @@
-"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve."""
+"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve, sweep."""
 
 from __future__ import annotations
 
@@ -47,6 +47,16 @@ def direction(text: str) -> tuple[float, float, float]:
     if x == y == z == 0.0:
         raise argparse.ArgumentTypeError("the push direction must not be zero")
     return (x, y, z)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
 
 
 def port(text: str) -> int:
@@ -121,6 +131,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
+
+    from app.sweep.engines import ENGINES
+
+    p = sub.add_parser("sweep", help="a grid of experiments from a TOML spec, on a process pool or Dask; resumable")
+    p.add_argument("spec", help="the spec (TOML; see README), or builtin:NAME, e.g. builtin:table_grid")
+    p.add_argument("--out", required=True, help="results folder; run again into it to resume")
+    p.add_argument("--engine", choices=ENGINES, default="local", help="local process pool (default) or Dask")
+    p.add_argument("--workers", type=positive_int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, help="with --engine dask: an existing scheduler, tcp://host:8786")
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = sub.add_parser("serve", help="the live demo")
     p.add_argument("--host", default="127.0.0.1")
@@ -243,10 +264,27 @@ def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return serve(args.host, args.port, args.viser_port, args.data, args.redundant)
 
 
+def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.sweep.run import run_sweep
+    from app.sweep.spec import load_spec
+
+    if args.scheduler is not None and args.engine != "dask":
+        parser.error("--scheduler needs --engine dask")
+    spec = load_spec(args.spec)
+    try:
+        result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished cases are kept in {args.out}; run again to resume", file=sys.stderr)
+        return 130
+    print_result(result, args.json)
+    return 0
+
+
 COMMANDS = {
     "learn": cmd_learn,
     "experiment": cmd_experiment,
     "table": cmd_table,
     "bench": cmd_bench,
     "serve": cmd_serve,
+    "sweep": cmd_sweep,
 }

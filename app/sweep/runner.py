@@ -1,0 +1,139 @@
+"""The worker's side of a sweep: run one case and return its row.
+
+Each worker (a pool process, or a Dask worker thread) keeps one CaseRunner. It loads (or learns) the
+CMP of each load once, builds the controller's reference from it once, warms the compiled kernels
+once, and keeps the last few runs without a push, which many cases share (every push of a grid with
+the same gains). The rows do not depend on which worker ran a case, nor in what order: every number
+is a function of the case's parameters alone, except the timing columns.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections import OrderedDict
+from typing import Any, NamedTuple
+
+from app.errors import BimanualCmpError, InputError
+from app.sweep._core import ControllerConfig, Episode, load_or_learn, metrics, reference_from_cmp, run_episode
+from app.sweep.spec import Case, build_config, build_push
+
+logger = logging.getLogger(__name__)
+
+#: Columns that measure the machine rather than the controller: the only ones that differ between runs.
+TIMING_COLUMNS = ("wall_s", "realtime_factor")
+#: Runs without a push kept per worker (each holds every tick of an episode: a few MB).
+FREE_RUNS_KEPT = 8
+#: Ticks of the warm-up episode that loads (or compiles) the kernels.
+WARMUP_S = 0.02
+
+
+class Task(NamedTuple):
+    """A learned task on one robot: the robot, the controller's reference and its length [s]."""
+
+    robot: Any
+    reference: Any
+    duration_s: float
+
+
+def episode_s(case: Case, task_s: float) -> float | None:
+    """How long the case's episodes run [s]: to ``tail_s`` after the push, capped at the task; None: all of it."""
+    p = case.params
+    if p["tail_s"] is None:
+        return None
+    return min(task_s, p["push_start"] + p["push_duration"] + p["tail_s"])
+
+
+def check_push_start(params: dict[str, Any], task_s: float) -> None:
+    """Refuse a push that starts after the task has ended (InputError naming push_start)."""
+    if params["push_peak"] > 0.0 and params["push_start"] > task_s:
+        raise InputError(f"push_start {params['push_start']:g} s is after the end of the task ({task_s:.1f} s)")
+
+
+class CaseRunner:
+    """One worker's tasks and recent runs without a push; ``run(case)`` gives the case's row.
+
+    Args:
+        data: the data folder of the CMPs (None: $BIMANUAL_CMP_DATA or the default).
+    """
+
+    def __init__(self, data: str | None) -> None:
+        self.data = data
+        self._tasks: dict[tuple[float, bool], Task] = {}
+        self._free: OrderedDict[tuple[Any, ...], Episode] = OrderedDict()
+
+    def task(self, load_kg: float, redundant: bool) -> Task:
+        """The robot and reference of one load, loaded (or learned) on first use; warms the kernels once."""
+        key = (load_kg, redundant)
+        if key not in self._tasks:
+            robot, cmp, path = load_or_learn(load_kg, redundant, folder=self.data)
+            reference = reference_from_cmp(robot, cmp)
+            if not self._tasks:
+                run_episode(robot, reference, ControllerConfig(), "entire", None, duration_s=WARMUP_S)
+            self._tasks[key] = Task(robot, reference, float(cmp.duration_s))
+            logger.info("worker %d: loaded %s", os.getpid(), path.name)
+        return self._tasks[key]
+
+    def _free_run(
+        self, task: Task, key: tuple[Any, ...], variant: str, config: ControllerConfig, duration_s: float | None
+    ) -> Episode:
+        if key in self._free:
+            self._free.move_to_end(key)
+            return self._free[key]
+        episode = run_episode(task.robot, task.reference, config, variant, None, duration_s=duration_s)
+        self._free[key] = episode
+        if len(self._free) > FREE_RUNS_KEPT:
+            self._free.popitem(last=False)
+        return episode
+
+    def run(self, case: Case) -> dict[str, Any]:
+        """The case's row: its id, parameters, status, and every metric of the experiment JSON.
+
+        A case whose inputs the core refuses (a BimanualCmpError) gives a row with status "failed" and
+        the message; a diverged run is a result (status "ok", diverged true).
+        """
+        p = case.params
+        wall0 = time.perf_counter()
+        row: dict[str, Any] = {"case_id": case.case_id, **p}
+        try:
+            push, config = build_push(p), build_config(p)
+            task = self.task(p["load"], p["redundant"])
+            check_push_start(p, task.duration_s)
+            duration = episode_s(case, task.duration_s)
+            key = (p["load"], p["redundant"], p["variant"], config, duration)
+            free = self._free_run(task, key, p["variant"], config, duration)
+            pushed = (
+                free
+                if push is None
+                else run_episode(task.robot, task.reference, config, p["variant"], push, duration_s=duration)
+            )
+        except BimanualCmpError as exc:
+            return {**row, "status": "failed", "error": str(exc)}
+        result = metrics(pushed, free, push)
+        dt_s = task.robot.mj_model.opt.timestep
+        sim_s = dt_s * (len(pushed.t_s) + (0 if pushed is free else len(free.t_s)))
+        wall_s = time.perf_counter() - wall0
+        row.update(status="ok", error=None)
+        row.update((k, v) for k, v in result.items() if k not in p)
+        row.update(sim_s=sim_s, wall_s=wall_s, realtime_factor=sim_s / wall_s)
+        return row
+
+
+_THREAD = threading.local()
+
+
+def run_case(case: Case, data: str | None) -> dict[str, Any]:
+    """Run one case on this worker's CaseRunner (one per process or thread, made on first use)."""
+    runner: CaseRunner | None = getattr(_THREAD, "runner", None)
+    if runner is None or runner.data != data:
+        runner = _THREAD.runner = CaseRunner(data)
+    return runner.run(case)
+
+
+def warm_worker(data: str | None, tasks: list[tuple[float, bool]]) -> None:
+    """Load the sweep's tasks and warm the kernels before the first case (a pool's initializer)."""
+    runner = _THREAD.runner = CaseRunner(data)
+    for load_kg, redundant in tasks:
+        runner.task(load_kg, redundant)
