@@ -20,22 +20,15 @@ from tqdm import tqdm
 from app.controller import VFT_TRANSLATIONS, ControllerConfig
 from app.experiment import Episode, PushProfile, metrics, reference_from_cmp, run_episode
 from app.learning import load_or_learn
-from app.robot import ARMS
+from app.sweep.spec import load_spec
 
-DIRECTIONS: tuple[tuple[float, float, float], ...] = (
-    (1.0, 0.0, 0.0),
-    (-1.0, 0.0, 0.0),
-    (0.0, 1.0, 0.0),
-    (0.0, -1.0, 0.0),
-    (0.0, 0.0, 1.0),
-    (0.0, 0.0, -1.0),
-    (1.0, 1.0, 1.0),
-    (-1.0, 1.0, -1.0),
-)
-MAGNITUDES_N = (10.0, 25.0)
-GRID_VARIANTS = ("vft", "entire")
-PUSH_START_S, PUSH_DURATION_S = 2.0, 3.0
-EPISODE_S = PUSH_START_S + PUSH_DURATION_S + 0.5
+#: The grid's cases: the built-in sweep spec app/specs/table_grid.toml (``python -m app sweep builtin:table_grid``).
+GRID_SPEC = load_spec("builtin:table_grid")
+DIRECTIONS: tuple[tuple[float, float, float], ...] = GRID_SPEC.values("push_dir")
+MAGNITUDES_N: tuple[float, ...] = GRID_SPEC.values("push_peak")
+GRID_VARIANTS: tuple[str, ...] = GRID_SPEC.values("variant")
+(PUSH_START_S,), (PUSH_DURATION_S,) = GRID_SPEC.values("push_start"), GRID_SPEC.values("push_duration")
+EPISODE_S = PUSH_START_S + PUSH_DURATION_S + float(GRID_SPEC.tail_s or 0.0)
 
 _WORKER: dict[str, Any] = {}
 
@@ -90,7 +83,8 @@ def run_grid(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     load_or_learn(load_kg, folder=data)  # learn once here, not in every worker
-    jobs = list(itertools.product(VFT_TRANSLATIONS, GRID_VARIANTS, ARMS, DIRECTIONS, MAGNITUDES_N))
+    keys = ("vft_translation", "variant", "push_arm", "push_dir", "push_peak")
+    jobs = [tuple(case.params[k] for k in keys) for case in GRID_SPEC.cases()]
     workers = workers or max(1, min(4, os.cpu_count() or 1))
     with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(load_kg, data)) as pool:
         rows = list(tqdm(pool.map(_cell, jobs), total=len(jobs), desc="grid", unit="push"))
