@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from app.controller import VARIANTS, VFT_TRANSLATIONS, ControllerConfig, ExpectedTorque, Gains, variant_switches
 from app.experiment import Episode, PushProfile, metrics, reference_from_cmp, run_episode
-from app.learning import load_or_learn
+from app.learning import cmp_filename, load_or_learn  # cmp_filename: where the tests store a CMP
 from app.robot import ARMS, RobotConfig
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "Gains",
     "PushProfile",
     "RobotConfig",
+    "cmp_filename",
     "load_or_learn",
     "metrics",
     "reference_from_cmp",

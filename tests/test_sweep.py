@@ -1,0 +1,287 @@
+"""``python -m app sweep``: specs, both engines giving the same rows, resuming a killed sweep."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import app
+from app.cli import main
+from app.controller import ControllerConfig, Gains
+from app.errors import StorageError
+from app.experiment import PushProfile, metrics, run_episode
+from app.robot import Robot
+from app.sweep._core import cmp_filename
+from app.sweep.runner import TIMING_COLUMNS
+from app.sweep.spec import SpecError, builtin_specs, load_spec, parse_spec
+from app.sweep.store import JOURNAL_NAME, ResultStore, read_results
+from app.sweep.summary import pareto_front
+
+REPO = Path(app.__file__).resolve().parent.parent
+# 16 cases of 1.7 s episodes: both engines run them in seconds
+SMALL_SPEC = """
+[grid]
+variant = ["vft", "entire"]
+push_arm = "all"
+push_peak = [0, 15]
+K_rel_pos_n_per_m = [1000, 2000]
+push_start = 0.5
+push_duration = 1.0
+
+[run]
+tail_s = 0.2
+"""
+# 40 cases of 3.5 s episodes on one worker: long enough to be killed halfway
+RESUME_SPEC = """
+[grid]
+variant = ["biman", "entire"]
+push_dir = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [-1, 1, -1]]
+push_peak = [5, 10, 15, 20]
+push_start = 1.0
+push_duration = 2.0
+
+[run]
+tail_s = 0.5
+"""
+CONTRACT_KEYS = {"cases", "done", "failed", "wall_s", "results", "engine", "workers"}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory, short_cmp) -> Path:  # type: ignore[no-untyped-def]
+    """A data folder holding the short (8 s) task's CMP for the default load, as load_or_learn stores it."""
+    folder = tmp_path_factory.mktemp("data")
+    short_cmp[0].save(folder / cmp_filename(2.5, False))
+    return folder
+
+
+def write_spec(folder: Path, text: str, name: str = "spec.toml") -> Path:
+    path = folder / name
+    path.write_text(text)
+    return path
+
+
+def sweep(spec: Path, out: Path, data: Path, *flags: str) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    command = [sys.executable, "-m", "app", "sweep", str(spec), "--out", str(out), "--data", str(data), *flags]
+    return subprocess.Popen(
+        command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+
+
+def sweep_json(spec: Path, out: Path, data: Path, *flags: str) -> dict[str, Any]:
+    proc = sweep(spec, out, data, "--json", *flags)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr
+    result: dict[str, Any] = json.loads(stdout)  # stdout holds the one JSON object ...
+    assert ("sweep:" in stderr) == (result["ran"] > 0)  # ... and the progress bar is on stderr, if any ran
+    return result
+
+
+def same_value(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=0.0, abs_tol=1e-9) or (math.isnan(a) and math.isnan(b))
+    return bool(a == b)
+
+
+def test_local_and_dask_engines_give_identical_rows(tmp_path: Path, data: Path, robot: Robot, short_reference) -> None:  # type: ignore[no-untyped-def]
+    spec = write_spec(tmp_path, SMALL_SPEC)
+    expected_ids = [c.case_id for c in load_spec(spec).cases()]
+    runs = {}
+    for engine in ("local", "dask"):
+        result = sweep_json(spec, tmp_path / engine, data, "--engine", engine, "--workers", "2")
+        assert set(result) >= CONTRACT_KEYS
+        assert (result["cases"], result["done"], result["failed"], result["ran"]) == (16, 16, 0, 16)
+        assert (result["engine"], result["workers"]) == (engine, 2)
+        assert result["results"] == str(tmp_path / engine / "results.parquet")
+        rows = read_results(result["results"])
+        assert [r["case_id"] for r in rows] == expected_ids  # one row per case, in the spec's order
+        runs[engine] = rows
+    for local, dask in zip(runs["local"], runs["dask"], strict=True):
+        assert set(local) == set(dask)
+        differing = [k for k in local if k not in TIMING_COLUMNS and not same_value(local[k], dask[k])]
+        assert not differing, (local["case_id"], differing)
+
+    # the rows hold the experiment's metrics of the case they name: one rebuilt here by hand
+    row = next(
+        r
+        for r in runs["local"]
+        if (r["variant"], r["push_arm"], r["push_peak"], r["K_rel_pos_n_per_m"]) == ("entire", "right", 15.0, 1000.0)
+    )
+    config = ControllerConfig(gains=Gains(K_rel_pos_n_per_m=1000.0))
+    push = PushProfile("right", (0.0, 1.0, 0.0), 15.0, 0.5, 1.0)
+    pushed = run_episode(robot, short_reference, config, "entire", push, duration_s=1.7)
+    free = run_episode(robot, short_reference, config, "entire", None, duration_s=1.7)
+    for key, value in metrics(pushed, free, push).items():
+        assert same_value(row[key], value), key
+    assert row["status"] == "ok" and row["error"] is None and row["sim_s"] == pytest.approx(3.4)
+    unpushed = [r for r in runs["local"] if r["push_peak"] == 0.0]
+    assert len(unpushed) == 8 and all(r["applied_n"] == 0.0 and r["compliance_m_per_n"] is None for r in unpushed)
+
+    summary = (tmp_path / "local" / "summary.md").read_text()
+    for group in ("### vft, force", "### entire, force", "## Diverged cases: 0", "## Failed cases: 0"):
+        assert group in summary
+    assert (tmp_path / "local" / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def journal_lines(out: Path) -> list[str]:
+    path = out / JOURNAL_NAME
+    return path.read_text().splitlines() if path.exists() else []
+
+
+def test_killed_sweep_resumes_and_ends_with_each_case_once(tmp_path: Path, data: Path) -> None:
+    spec = write_spec(tmp_path, RESUME_SPEC)
+    out = tmp_path / "out"
+    proc = sweep(spec, out, data, "--workers", "1")
+    deadline = time.monotonic() + 60.0
+    while len(journal_lines(out)) < 5 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its pool, mid-run
+    proc.communicate(timeout=30)
+    before = len(journal_lines(out))
+    assert 5 <= before < 40, f"the kill came at {before} of 40 cases"
+
+    result = sweep_json(spec, out, data, "--workers", "1")
+    assert (result["cases"], result["done"], result["failed"]) == (40, 40, 0)
+    assert result["ran"] in (40 - before, 40 - before + 1)  # +1: a line the kill cut short is run again
+    ids = [json.loads(line)["case_id"] for line in journal_lines(out)]
+    assert len(ids) == len(set(ids)) == 40
+    rows = read_results(result["results"])
+    assert sorted(r["case_id"] for r in rows) == sorted(ids)
+
+    again = sweep_json(spec, out, data, "--workers", "1")  # a finished sweep does no work
+    assert (again["ran"], again["done"]) == (0, 40)
+    assert len(journal_lines(out)) == 40
+
+
+def test_journal_drops_a_line_cut_short_and_appends_after_it(tmp_path: Path) -> None:
+    rows = [{"case_id": f"c{i}", "status": "ok", "x": i / 3} for i in range(2)]
+    text = "".join(json.dumps(r) + "\n" for r in rows) + '{"case_id": "c2", "sta'
+    (tmp_path / JOURNAL_NAME).write_text(text)
+    with ResultStore(tmp_path) as store:
+        assert list(store.rows) == ["c0", "c1"] and store.rows["c1"]["x"] == 1 / 3
+        store.add({"case_id": "c2", "status": "ok", "x": 2.0})
+    with ResultStore(tmp_path) as store:
+        assert list(store.rows) == ["c0", "c1", "c2"]
+    with ResultStore(tmp_path), pytest.raises(StorageError, match="another sweep"), ResultStore(tmp_path):
+        pass
+
+
+BAD_SPECS = [
+    ("K_rel_pos = [1000]", "K_rel_pos: unknown parameter; did you mean K_rel_pos_n_per_m?"),
+    ("push_peak = [10, 500]", "push_peak"),
+    ("push_dir = [[0, 0, 0]]", "push_dir"),
+    ("push_dir = [[0, 1]]", "push_dir"),
+    ("variant = ['fast']", "variant"),
+    ("load = [11]", "load"),
+    ("K_q_nm_per_rad = [-1]", "K_q_nm_per_rad"),
+    ("vft_translation = ['forces']", "vft_translation"),
+    ("push_arm = []", "push_arm"),
+    ("push_peak = [10, 10.0]", "push_peak"),
+    ("push_peak = [true]", "push_peak"),
+    ("redundant = [1]", "redundant"),
+]
+
+
+@pytest.mark.parametrize(("line", "field"), BAD_SPECS, ids=[b[0] for b in BAD_SPECS])
+def test_a_bad_grid_value_exits_2_naming_the_field_before_learning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], line: str, field: str
+) -> None:
+    extra = "" if line.startswith("variant") else "variant = ['entire']\n"
+    spec = write_spec(tmp_path, f"[grid]\n{extra}{line}\n")
+    empty = tmp_path / "data"
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--data", str(empty)]) == 2
+    err = capsys.readouterr().err
+    assert field in err and "[grid]" in err, err
+    assert not empty.exists() and not (tmp_path / "out").exists()  # nothing learned, nothing written
+
+
+@pytest.mark.parametrize(
+    ("text", "field"),
+    [
+        ("[grid]\npush_peak = [10]\n", "variant is required"),
+        ("[grid]\nvariant = 'all'\n[sample]\nn = 6\n", "[sample] n: 6 is more than the grid's 5 cases"),
+        ("[grid]\nvariant = 'all'\n[sample]\nn = 2\nseed = -1\n", "[sample] seed"),
+        ("[grid]\nvariant = 'all'\n[run]\ntail = 1\n", "[run] tail: unknown key"),
+        ("[grid]\nvariant = 'all'\n[run]\ntail_s = -1\n", "[run] tail_s"),
+        ("[grids]\nvariant = 'all'\n", "unknown table [grids]"),
+        ("[grid]\nvariant = [\n", "not valid TOML"),
+    ],
+)
+def test_a_bad_spec_exits_2_naming_the_table_or_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, field: str
+) -> None:
+    spec = write_spec(tmp_path, text)
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out")]) == 2
+    assert field in capsys.readouterr().err
+
+
+def test_bad_command_lines_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sweep", str(tmp_path / "missing.toml"), "--out", str(tmp_path)]) == 2
+    assert "cannot read spec" in capsys.readouterr().err
+    assert main(["sweep", "builtin:nothing", "--out", str(tmp_path)]) == 2
+    assert "table_grid" in capsys.readouterr().err  # the message lists the built-in specs
+    for flags in (["--engine", "local", "--scheduler", "tcp://127.0.0.1:1"], ["--workers", "0"], ["--engine", "spark"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["sweep", "builtin:table_grid", "--out", str(tmp_path / "out"), *flags])
+        assert exc.value.code == 2
+
+
+def test_a_push_after_the_task_exits_2_naming_push_start(
+    tmp_path: Path, data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    spec = write_spec(tmp_path, "[grid]\nvariant = 'entire'\npush_start = 30.0\n")  # the stored task is 8 s long
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--data", str(data)]) == 2
+    assert "push_start 30 s is after the end of the task" in capsys.readouterr().err
+
+
+def test_case_ids_hash_the_parameters_not_their_spelling() -> None:
+    a = parse_spec({"grid": {"variant": ["rec"], "push_peak": [10, 20], "K_q_nm_per_rad": 30}}, "a")
+    b = parse_spec({"grid": {"K_q_nm_per_rad": [30.0], "push_peak": [10.0, 20.0], "variant": "rec"}}, "b")
+    c = parse_spec({"grid": {"variant": ["rec"], "push_peak": [10, 20], "K_q_nm_per_rad": 31}}, "c")
+    ids = [case.case_id for case in a.cases()]
+    assert ids == [case.case_id for case in b.cases()]
+    assert len(set(ids)) == 2 and not set(ids) & {case.case_id for case in c.cases()}
+    defaults = parse_spec({"grid": {"variant": "rec", "push_peak": 20}}, "d").cases()[0]
+    assert (
+        defaults.params["push_start"] == PushProfile().start_s
+        and defaults.params["K_q_nm_per_rad"] == Gains().K_q_nm_per_rad
+    )
+
+
+def test_a_sample_is_a_seeded_subset_of_the_grid_in_grid_order() -> None:
+    grid = {"variant": "all", "push_peak": [1, 2, 3, 4, 5, 6], "push_arm": "all"}
+    full = [c.case_id for c in parse_spec({"grid": grid}, "full").cases()]
+    drawn = [c.case_id for c in parse_spec({"grid": grid, "sample": {"n": 12, "seed": 3}}, "s").cases()]
+    assert len(full) == 60 and len(set(drawn)) == 12 and set(drawn) <= set(full)
+    assert drawn == sorted(drawn, key=full.index)
+    assert drawn == [c.case_id for c in parse_spec({"grid": grid, "sample": {"n": 12, "seed": 3}}, "s").cases()]
+    assert drawn != [c.case_id for c in parse_spec({"grid": grid, "sample": {"n": 12, "seed": 4}}, "s").cases()]
+
+
+def test_pareto_front_matches_brute_force(rng: np.random.Generator) -> None:
+    x, y = rng.uniform(size=200), rng.uniform(size=200)
+    dominated = [bool(np.any((x >= x[i]) & (y <= y[i]) & ((x > x[i]) | (y < y[i])))) for i in range(200)]
+    front = pareto_front(x, y)
+    assert sorted(front.tolist()) == [i for i in range(200) if not dominated[i]]
+    assert np.all(np.diff(x[front]) > 0) and np.all(np.diff(y[front]) > 0)
+
+
+def test_the_table_grid_is_a_built_in_spec() -> None:
+    from app import grid
+
+    assert "table_grid" in builtin_specs()
+    cases = load_spec("builtin:table_grid").cases()
+    assert grid.GRID_SPEC.cases() == cases and len({c.case_id for c in cases}) == len(cases)
+    assert {c.params["push_dir"] for c in cases} == set(grid.DIRECTIONS)
+    with pytest.raises(SpecError, match="tail_s"):
+        parse_spec({"grid": {"variant": "all"}, "run": {"tail_s": "long"}}, "x")
