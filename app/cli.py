@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
     p.add_argument("--server", action="store_true", help="load-test a live server instead (loopback only)")
+    p.add_argument("--sweep", action="store_true", help="time the sweep engines instead: cases/s on 1 and 2 workers")
+    p.add_argument("--cases", type=positive_int, default=64, help="with --sweep: cases timed per run (default 64)")
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
@@ -241,6 +243,11 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
+    if args.sweep:
+        from app.sweep.bench import run_sweep_bench
+
+        print_result(run_sweep_bench(args.cases), args.json)
+        return 0
     if args.server:
         from app.loadtest import MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
 

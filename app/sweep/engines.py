@@ -22,7 +22,7 @@ if TYPE_CHECKING:
 
 ENGINES = ("local", "dask")
 #: Cases in flight per worker: enough that none idles while its next case is sent.
-IN_FLIGHT_PER_WORKER = 2
+IN_FLIGHT_PER_WORKER = 4
 #: How long to wait for a scheduler to answer, and for its first worker to join [s].
 CONNECT_TIMEOUT_S = 30.0
 FIRST_WORKER_TIMEOUT_S = 300.0
@@ -36,6 +36,8 @@ class SweepAbortedError(BimanualCmpError):
 
 
 Row = dict[str, Any]
+#: What a worker runs per case: (case, data folder) -> row. app.sweep.runner.run_case, or a bench's stand-in.
+CaseFunction = Callable[["Case", "str | None"], Row]
 
 
 class Engine:
@@ -72,12 +74,14 @@ class LocalEngine(Engine):
 
     name = "local"
 
-    def __init__(self, workers: int, data: str | None, tasks: list[tuple[float, bool]]) -> None:
+    def __init__(
+        self, workers: int, data: str | None, tasks: list[tuple[float, bool]], function: CaseFunction | None = None
+    ) -> None:
         from app.sweep.runner import run_case, warm_worker
 
         self._n = workers
         self._data = data
-        self._run_case = run_case
+        self._run_case = function or run_case
         self._pool = concurrent.futures.ProcessPoolExecutor(
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=warm_worker, initargs=(data, tasks)
         )
@@ -120,12 +124,14 @@ class DaskEngine(Engine):
 
     name = "dask"
 
-    def __init__(self, workers: int, scheduler: str | None, data: str | None) -> None:
+    def __init__(
+        self, workers: int, scheduler: str | None, data: str | None, function: CaseFunction | None = None
+    ) -> None:
         from app.sweep.runner import run_case
 
         self._distributed = distributed = import_distributed()
         self._data = data
-        self._run_case = run_case
+        self._run_case = function or run_case
         self._cluster = None
         try:
             if scheduler is None:
@@ -178,13 +184,18 @@ class DaskEngine(Engine):
 
 
 def make_engine(
-    name: str, workers: int, scheduler: str | None, data: str | None, tasks: list[tuple[float, bool]]
+    name: str,
+    workers: int,
+    scheduler: str | None,
+    data: str | None,
+    tasks: list[tuple[float, bool]],
+    function: CaseFunction | None = None,
 ) -> Engine:
-    """Start an engine by name (one of ENGINES)."""
+    """Start an engine by name (one of ENGINES); its workers run ``function`` (default: run_case)."""
     if name == "local":
-        return LocalEngine(workers, data, tasks)
+        return LocalEngine(workers, data, tasks, function)
     if name == "dask":
-        return DaskEngine(workers, scheduler, data)
+        return DaskEngine(workers, scheduler, data, function)
     raise UnknownNameError("engine", name, ENGINES)
 
 

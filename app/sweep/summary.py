@@ -147,16 +147,21 @@ def _plot(path: Path, groups: dict[tuple[str, str], list[Row]]) -> None:
             ax.step(
                 [r[X_KEY] * 1e3 for r in front],
                 [r[Y_KEY] * 1e3 for r in front],
-                where="post",
+                where="pre",  # the best relative error reachable at this compliance or more
                 color=points.get_facecolor()[0][:3],
                 lw=1.5,
+                marker="o",
+                ms=4,
                 label=f"{translation}: Pareto front",
             )
         ax.set_title(f"{variant}" + (f" ({n_diverged} diverged, not shown)" if n_diverged else ""))
         ax.set_xlabel("absolute compliance [mm/N] (more is softer)")
         ax.set_ylabel("relative error [mm/N] (less is better)")
-        if ys and min(ys) > 0.0:
+        if ys and min(ys) > 0.0 and max(ys) > 10.0 * min(ys):  # a log scale only where it spans a decade
             ax.set_yscale("log")
+        else:
+            ax.ticklabel_format(axis="y", useOffset=False)
+        ax.ticklabel_format(axis="x", useOffset=False)
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
