@@ -277,6 +277,8 @@ def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if args.scheduler is not None and args.engine != "dask":
         parser.error("--scheduler needs --engine dask")
+    if args.scheduler is not None and args.workers is not None:
+        parser.error("--workers sizes a LocalCluster; the cluster at --scheduler has its own workers")
     spec = load_spec(args.spec)
     try:
         result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)

@@ -128,7 +128,14 @@ def test_local_and_dask_engines_give_identical_rows(tmp_path: Path, data: Path, 
     assert len(unpushed) == 8 and all(r["applied_n"] == 0.0 and r["compliance_m_per_n"] is None for r in unpushed)
 
     summary = (tmp_path / "local" / "summary.md").read_text()
-    for group in ("### vft, force", "### entire, force", "## Diverged cases: 0", "## Failed cases: 0"):
+    headings = (
+        "### vft, force",
+        "### entire, force",
+        "Settings on the front",
+        "## Diverged cases: 0",
+        "## Failed cases: 0",
+    )
+    for group in headings:
         assert group in summary
     assert (tmp_path / "local" / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -230,7 +237,12 @@ def test_bad_command_lines_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "cannot read spec" in capsys.readouterr().err
     assert main(["sweep", "builtin:nothing", "--out", str(tmp_path)]) == 2
     assert "table_grid" in capsys.readouterr().err  # the message lists the built-in specs
-    for flags in (["--engine", "local", "--scheduler", "tcp://127.0.0.1:1"], ["--workers", "0"], ["--engine", "spark"]):
+    for flags in (
+        ["--engine", "local", "--scheduler", "tcp://127.0.0.1:1"],
+        ["--engine", "dask", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"],
+        ["--workers", "0"],
+        ["--engine", "spark"],
+    ):
         with pytest.raises(SystemExit) as exc:
             main(["sweep", "builtin:table_grid", "--out", str(tmp_path / "out"), *flags])
         assert exc.value.code == 2
@@ -270,10 +282,12 @@ def test_a_sample_is_a_seeded_subset_of_the_grid_in_grid_order() -> None:
 
 def test_pareto_front_matches_brute_force(rng: np.random.Generator) -> None:
     x, y = rng.uniform(size=200), rng.uniform(size=200)
+    x[:20], y[:20] = x[20:40], y[20:40]  # equal points: neither dominates the other
+    x[40:50] = x[50:60]  # equal compliance, different relative error
     dominated = [bool(np.any((x >= x[i]) & (y <= y[i]) & ((x > x[i]) | (y < y[i])))) for i in range(200)]
     front = pareto_front(x, y)
     assert sorted(front.tolist()) == [i for i in range(200) if not dominated[i]]
-    assert np.all(np.diff(x[front]) > 0) and np.all(np.diff(y[front]) > 0)
+    assert np.all(np.diff(x[front]) >= 0) and np.all(np.diff(y[front]) >= 0)
 
 
 def test_the_table_grid_is_a_built_in_spec() -> None:

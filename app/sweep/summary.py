@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from app.sweep.spec import Spec
+from app.sweep.spec import PARAMETERS, Spec
 
 Row = dict[str, Any]
 X_KEY, Y_KEY = "compliance_m_per_n", "rel_rejection_m_per_n"
@@ -28,19 +28,15 @@ SUMMARY_NAME, FIGURE_NAME = "summary.md", "summary.png"
 def pareto_front(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Indices of the non-dominated points for larger ``x`` and smaller ``y``, by increasing ``x``.
 
-    Of points that are equal in both, one is kept.
+    A point is dominated when another is at least as good in both and better in one; points equal in
+    both are all kept.
     """
     order = np.lexsort((y, -x))  # by x, largest first; equal x by y, smallest first
-    front, best_y = [], np.inf
+    front: list[int] = []
     for i in order:
-        if y[i] < best_y:
+        if not front or y[i] < y[front[-1]] or (y[i] == y[front[-1]] and x[i] == x[front[-1]]):
             front.append(int(i))
-            best_y = y[i]
     return np.array(front[::-1], dtype=int)
-
-
-def _is_pushed(row: Row) -> bool:
-    return row["status"] == "ok" and not row["diverged"] and row.get(X_KEY) is not None
 
 
 def _cell(value: Any) -> str:
@@ -70,18 +66,46 @@ def groups_of(rows: list[Row]) -> dict[tuple[str, str], list[Row]]:
 
 
 def front_rows(rows: list[Row]) -> list[Row]:
-    """The rows of one group on its Pareto front, by increasing compliance."""
-    pushed = [r for r in rows if _is_pushed(r)]
-    if not pushed:
+    """The rows on the Pareto front of X_KEY against Y_KEY (each row must have both), by increasing X_KEY."""
+    if not rows:
         return []
-    x = np.array([r[X_KEY] for r in pushed])
-    y = np.array([r[Y_KEY] for r in pushed])
-    return [pushed[i] for i in pareto_front(x, y)]
+    x = np.array([r[X_KEY] for r in rows])
+    y = np.array([r[Y_KEY] for r in rows])
+    return [rows[i] for i in pareto_front(x, y)]
+
+
+def pushed_rows(rows: list[Row]) -> list[Row]:
+    """The cases that ran with a push and did not diverge (those with a compliance)."""
+    return [r for r in rows if r["status"] == "ok" and not r["diverged"] and r.get(X_KEY) is not None]
+
+
+def settings_of(rows: list[Row], names: list[str]) -> list[Row]:
+    """One row per controller setting (the values of ``names``) over its pushes.
+
+    Each holds the setting's values, ``pushes`` (pushed cases that ran), ``diverged`` (cases that
+    diverged), the median compliance and the worst relative error per newton over its pushes (None
+    without any).
+    """
+    by: dict[tuple[Any, ...], list[Row]] = {}
+    for row in rows:
+        if row["status"] == "ok":
+            by.setdefault(tuple(row[n] for n in names), []).append(row)
+    out = []
+    for key, group in by.items():
+        pushed = pushed_rows(group)
+        x = float(np.median([r[X_KEY] for r in pushed])) if pushed else None
+        y = max(r[Y_KEY] for r in pushed) if pushed else None
+        diverged = sum(bool(r["diverged"]) for r in group)
+        out.append(
+            {**dict(zip(names, key, strict=True)), "pushes": len(pushed), "diverged": diverged, X_KEY: x, Y_KEY: y}
+        )
+    return out
 
 
 def write_summary(out: Path, spec: Spec, rows: list[Row], results: Path) -> tuple[Path, Path]:
     """Write summary.md and summary.png for the rows (one per case); returns both paths."""
     varying = [name for name, values in spec.grid if len(values) > 1 and name not in GROUP_KEYS]
+    setting_names = [name for name in varying if PARAMETERS[name].target != "push"]
     failed = [r for r in rows if r["status"] != "ok"]
     diverged = [r for r in rows if r["status"] == "ok" and r["diverged"]]
     unpushed = [r for r in rows if r["status"] == "ok" and not r["diverged"] and r.get(X_KEY) is None]
@@ -107,12 +131,26 @@ def write_summary(out: Path, spec: Spec, rows: list[Row], results: Path) -> tupl
     head = {X_KEY: "compliance [mm/N]", Y_KEY: "relative error [mm/N]"}
     groups = groups_of(rows)
     for (variant, translation), group in groups.items():
-        front = front_rows(group)
-        n_pushed = sum(_is_pushed(r) for r in group)
+        front = front_rows(pushed_rows(group))
+        n_pushed = len(pushed_rows(group))
         lines += ["", f"### {variant}, {translation}: {len(front)} of {n_pushed} pushed cases on the front", ""]
         if front:
             shown = [{**r, X_KEY: r[X_KEY] * 1e3, Y_KEY: r[Y_KEY] * 1e3} for r in front]
             lines += _table(shown, [X_KEY, Y_KEY, *varying, "case_id"], head)
+        if setting_names:
+            settings = settings_of(group, setting_names)
+            usable = [r for r in settings if r["pushes"] and not r["diverged"]]
+            best = front_rows(usable)
+            lines += [
+                "",
+                f"Settings on the front ({len(best)} of {len(settings)}; a setting that diverged under any push is "
+                "left out): the median compliance over its pushes against its worst relative error.",
+                "",
+            ]
+            if best:
+                shown = [{**r, X_KEY: r[X_KEY] * 1e3, Y_KEY: r[Y_KEY] * 1e3} for r in best]
+                worst = {Y_KEY: "worst relative error [mm/N]", X_KEY: "median compliance [mm/N]"}
+                lines += _table(shown, [X_KEY, Y_KEY, *setting_names, "pushes"], worst)
     for title, listed, extra in (("Diverged cases", diverged, []), ("Failed cases", failed, ["error"])):
         lines += ["", f"## {title}: {len(listed)}", ""]
         if listed:
@@ -138,12 +176,12 @@ def _plot(path: Path, groups: dict[tuple[str, str], list[Row]]) -> None:
             if v != variant:
                 continue
             n_diverged += sum(r["status"] == "ok" and bool(r["diverged"]) for r in group)
-            pushed = [r for r in group if _is_pushed(r)]
+            pushed = pushed_rows(group)
             ys += [r[Y_KEY] for r in pushed]
             points = ax.scatter(
                 [r[X_KEY] * 1e3 for r in pushed], [r[Y_KEY] * 1e3 for r in pushed], alpha=0.35, s=14, label=translation
             )
-            front = front_rows(group)
+            front = front_rows(pushed)
             ax.step(
                 [r[X_KEY] * 1e3 for r in front],
                 [r[Y_KEY] * 1e3 for r in front],
