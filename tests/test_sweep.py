@@ -188,6 +188,7 @@ BAD_SPECS = [
     ("push_peak = [10, 500]", "push_peak"),
     ("push_dir = [[0, 0, 0]]", "push_dir"),
     ("push_dir = [[0, 1]]", "push_dir"),
+    ("push_dir = []", "push_dir: an empty list gives no cases"),
     ("variant = ['fast']", "variant"),
     ("load = [11]", "load"),
     ("K_q_nm_per_rad = [-1]", "K_q_nm_per_rad"),

@@ -72,7 +72,8 @@ def run_sweep(
         raise InputError("--scheduler needs --engine dask")
     if engine == "dask":
         import_distributed()  # a missing extra is said before anything is learned
-    n_workers: int | None = workers or default_workers()
+    n_workers = workers or default_workers()
+    reported: int | None = None if scheduler is not None else n_workers  # a cluster's is known once it runs
     cases = spec.cases()
     with ResultStore(out) as store:
         todo = [c for c in cases if c.case_id not in store.rows]
@@ -84,7 +85,7 @@ def run_sweep(
             for case in todo:
                 check_push_start(case.params, task_s[(case.params["load"], case.params["redundant"])])
             with (
-                make_engine(engine, n_workers or 1, scheduler, data, tasks) as runner,
+                make_engine(engine, n_workers, scheduler, data, tasks) as runner,
                 tqdm(
                     total=len(cases),
                     initial=len(cases) - len(todo),
@@ -94,15 +95,13 @@ def run_sweep(
                     file=sys.stderr,
                 ) as bar,
             ):
-                n_workers = runner.workers()
+                reported = runner.workers()
 
                 def on_row(row: dict[str, Any]) -> None:
                     store.add(row)
                     bar.update()
 
                 run_cases(runner, todo, on_row)
-        elif scheduler is not None:
-            n_workers = None
         rows = [store.rows[c.case_id] for c in cases]
         results = store.write_results(rows)
         summary, figure = write_summary(Path(out), spec, rows, results)
@@ -117,5 +116,5 @@ def run_sweep(
         "summary": str(summary),
         "figure": str(figure),
         "engine": engine,
-        "workers": n_workers,
+        "workers": reported,
     }

@@ -193,7 +193,7 @@ def _values(p: Parameter, raw: Any, where: str) -> tuple[Any, ...]:
     """A grid axis: a list, one value, or "all" for every choice of an enumerated parameter."""
     if raw == ALL and p.choices is not None:
         items: list[Any] = list(p.choices)
-    elif isinstance(p.default, tuple) and isinstance(raw, list) and not any(isinstance(v, list) for v in raw):
+    elif isinstance(p.default, tuple) and isinstance(raw, list) and raw and not any(isinstance(v, list) for v in raw):
         items = [raw]  # one vector, e.g. push_dir = [0, 1, 0]
     elif isinstance(raw, list):
         items = raw
