@@ -8,10 +8,10 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from app.controller import ControllerConfig
-from app.experiment import PushProfile, reference_from_cmp, run_episode
+from app.control import ControllerConfig, reference_from_cmp
+from app.experiment import run_episode
 from app.learning import load_or_learn
-from app.sim import Plant
+from app.sim import Plant, PushProfile
 
 
 def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
@@ -24,7 +24,7 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
     """
     robot, cmp, _ = load_or_learn(folder=folder)
     reference = reference_from_cmp(robot, cmp)
-    from app.controller import Controller
+    from app.control import Controller
 
     plant = Plant(robot)
     meas = plant.reset(reference.q_d[0])
@@ -37,7 +37,7 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
         mujoco.mj_step(model, data)
     mj_step_us = (time.perf_counter() - t0) / n * 1e6
 
-    # a few ticks first: the compiled kernels (app.fastpath) load from their cache, or compile, on the
+    # a few ticks first: the compiled law (app.control.laws) loads from its cache, or compiles, on the
     # first call; that one-off cost is reported apart from the per-tick time
     t0 = time.perf_counter()
     controller = Controller(robot, reference, ControllerConfig())

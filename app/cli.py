@@ -7,10 +7,19 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
+if TYPE_CHECKING:
+    from app.control import ControllerConfig
+
+from app.control.config import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS
 from app.errors import BimanualCmpError
+from app.robot import DEFAULT_LOAD_KG, MAX_LOAD_KG
+from app.sim import PushProfile
+from app.trajectory import TaskSpec
 
-VARIANT_NAMES = ("none", "rec", "biman", "vft", "entire")
+#: The defaults of a scripted push (the paper's experiment).
+PUSH = PushProfile()
 
 
 def finite_float(text: str) -> float:
@@ -59,38 +68,69 @@ def port(text: str) -> int:
     return value
 
 
+def load_kg(text: str) -> float:
+    value = nonnegative_float(text)
+    if value > MAX_LOAD_KG:
+        raise argparse.ArgumentTypeError(f"{text!r} is beyond {MAX_LOAD_KG:g} kg")
+    return value
+
+
 def add_push_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--push-arm", choices=("left", "right"), default="left", help="arm to push (default left)")
-    p.add_argument("--push-dir", type=direction, default=(0.0, 1.0, 0.0), help="world direction X,Y,Z (default 0,1,0)")
-    p.add_argument("--push-peak", type=nonnegative_float, default=20.0, help="peak force [N]; 0: no push (default 20)")
-    p.add_argument("--push-start", type=nonnegative_float, default=7.0, help="start of the push [s] (default 7)")
-    p.add_argument("--push-duration", type=positive_float, default=4.0, help="length of the push [s] (default 4)")
-    p.add_argument("--load", type=nonnegative_float, default=2.5, help="load per arm [kg] (default 2.5)")
+    d = PUSH.direction
+    p.add_argument("--push-arm", choices=("left", "right"), default=PUSH.arm, help=f"arm to push (default {PUSH.arm})")
+    p.add_argument(
+        "--push-dir",
+        type=direction,
+        default=d,
+        help=f"world direction X,Y,Z (default {d[0]:g},{d[1]:g},{d[2]:g}); write a negative one as --push-dir=-1,0,0",
+    )
+    p.add_argument(
+        "--push-peak",
+        type=nonnegative_float,
+        default=PUSH.peak_n,
+        help=f"peak force [N]; 0: no push (default {PUSH.peak_n:g})",
+    )
+    p.add_argument(
+        "--push-start",
+        type=nonnegative_float,
+        default=PUSH.start_s,
+        help=f"start of the push [s] (default {PUSH.start_s:g})",
+    )
+    p.add_argument(
+        "--push-duration",
+        type=positive_float,
+        default=PUSH.duration_s,
+        help=f"length of the push [s] (default {PUSH.duration_s:g})",
+    )
+    p.add_argument(
+        "--load", type=load_kg, default=DEFAULT_LOAD_KG, help=f"load per arm [kg] (default {DEFAULT_LOAD_KG:g})"
+    )
     p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
     p.add_argument("--redundant", action="store_true", help="7-joint arms with the null-space posture task")
     p.add_argument(
         "--vft-translation",
-        choices=("force", "displacement"),
+        choices=VFT_TRANSLATIONS,
         default=None,
-        help="copy the estimated force (the paper) or the TCP displacement (posture-compensated)",
+        help="what tau_vft copies onto the other arm: the estimated force (the paper) or the TCP displacement",
     )
     p.add_argument("--k-rel-rot", type=nonnegative_float, default=None, help="relative orientation gain [Nm/rad]")
 
 
-def controller_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser):  # type: ignore[no-untyped-def]
+def controller_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ControllerConfig:
     """The controller configuration the flags ask for (defaults where they are silent)."""
     from dataclasses import replace
 
-    from app.controller import ControllerConfig
+    from app.control import ControllerConfig
 
     config = ControllerConfig()
     if args.vft_translation is not None:
         config = replace(config, vft_translation=args.vft_translation)
     if args.k_rel_rot is not None:
-        if args.k_rel_rot > 500.0:
-            parser.error("--k-rel-rot must be at most 500 Nm/rad")
+        top = min(GAIN_LIMITS["K_rel_rot_nm_per_rad"].high, GAIN_LIMITS["D_rel_rot_nms_per_rad"].high / 0.04)
+        if args.k_rel_rot > top:
+            parser.error(f"--k-rel-rot must be at most {top:g} Nm/rad")
         # critical-ish damping for the wrist's inertia, scaled with the stiffness
-        gains = replace(config.gains, K_rel_rot_nm_per_rad=args.k_rel_rot, D_rel_rot_nms_per_rad=0.04 * args.k_rel_rot)
+        gains = config.gains.updated(K_rel_rot_nm_per_rad=args.k_rel_rot, D_rel_rot_nms_per_rad=0.04 * args.k_rel_rot)
         config = replace(config, gains=gains)
     return config
 
@@ -100,12 +140,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("learn", help="learn the CMPs into the data folder")
-    p.add_argument("--load", type=nonnegative_float, nargs="+", default=[2.5], help="loads [kg] (default 2.5)")
+    p.add_argument(
+        "--load", type=load_kg, nargs="+", default=[DEFAULT_LOAD_KG], help=f"loads [kg] (default {DEFAULT_LOAD_KG:g})"
+    )
     p.add_argument("--out", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
     p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
 
     p = sub.add_parser("experiment", help="one scripted experiment")
-    p.add_argument("--variant", choices=VARIANT_NAMES, required=True)
+    p.add_argument("--variant", choices=tuple(VARIANTS), required=True)
     add_push_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
@@ -151,21 +193,37 @@ def print_result(result: dict[str, object], as_json: bool) -> None:
         print(f"{key:>{width}}: {value:.4g}" if isinstance(value, float) else f"{key:>{width}}: {value}")
 
 
-def push_from_args(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    from app.experiment import PushProfile
-
+def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> PushProfile | None:
+    """The scripted push the flags ask for (None for --push-peak 0), checked before anything is learned."""
     if args.push_peak == 0.0:
         return None
-    return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
+    task_s = TaskSpec().duration_s  # the task every CMP is learned for
+    if args.push_start > task_s:
+        parser.error(f"--push-start {args.push_start:g} is after the end of the task ({task_s:g} s)")
+    try:
+        return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
+    except BimanualCmpError as exc:
+        parser.error(str(exc))
+
+
+def writable_folder(path: str, flag: str, parser: argparse.ArgumentParser) -> None:
+    """Create the folder if needed and check that a file can be written there (exit 2 if not)."""
+    from pathlib import Path
+
+    folder = Path(path)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as exc:
+        parser.error(f"{flag} {path}: cannot write there ({exc.strerror or exc})")
 
 
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from app.learning import load_or_learn
-
-    for load in args.load:
-        if load > 10.0:
-            parser.error(f"--load {load} is beyond 10 kg")
     from tqdm import tqdm
+
+    from app.learning import load_or_learn
 
     for load in args.load:
         with tqdm(total=100, desc=f"learning CMP for {load:.2f} kg", unit="%") as bar:
@@ -187,13 +245,9 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     from app.experiment import run_experiment
     from app.learning import load_or_learn
 
-    push = push_from_args(args)
+    push = push_from_args(args, parser)
     config = controller_config_from_args(args, parser)
-    if args.load > 10.0:
-        parser.error(f"--load {args.load} is beyond 10 kg")
     robot, cmp, _ = load_or_learn(args.load, args.redundant, folder=args.data)
-    if push is not None and push.start_s > cmp.duration_s:
-        parser.error(f"--push-start {push.start_s} is after the end of the task ({cmp.duration_s:.1f} s)")
     result, _, _ = run_experiment(robot, cmp, args.variant, push, config)
     result.update(load_kg=args.load, redundant=args.redundant, vft_translation=config.vft_translation)
     print_result(result, args.json)
@@ -203,10 +257,11 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
 def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.report import write_table
 
-    push = push_from_args(args)
+    push = push_from_args(args, parser)
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
+    writable_folder(args.out, "--out", parser)
     paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
     if args.grid:
         from app.grid import run_grid

@@ -9,56 +9,15 @@ measured joint torques) plus what only a simulation knows: the true applied forc
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
 from app.cmp import CMP
-from app.controller import Controller, ControllerConfig, Reference, build_reference, variant_switches
-from app.errors import DivergenceError, InputError
-from app.kinematics import ArmKinematics
-from app.robot import ARMS, Robot, check_arm
-from app.sim import MAX_PUSH_N, Plant, SensorConfig
-
-
-@dataclass(frozen=True)
-class PushProfile:
-    """A smooth force bump F(t) = peak sin^2(pi (t - start) / duration) along a world direction.
-
-    Args:
-        arm: "left" or "right".
-        direction: world direction (normalised here).
-        peak_n: peak force [N]; 0 means no push.
-        start_s: start time [s].
-        duration_s: length of the bump [s].
-    """
-
-    arm: str = "left"
-    direction: tuple[float, float, float] = (0.0, 1.0, 0.0)
-    peak_n: float = 20.0
-    start_s: float = 7.0
-    duration_s: float = 4.0
-
-    def __post_init__(self) -> None:
-        check_arm(self.arm)
-        d = np.asarray(self.direction, dtype=float)
-        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
-            raise InputError(f"push direction must be three finite numbers, not all zero; got {self.direction!r}")
-        if not (np.isfinite(self.peak_n) and 0.0 <= self.peak_n <= MAX_PUSH_N):
-            raise InputError(f"push peak must be in [0, {MAX_PUSH_N:.0f}] N, got {self.peak_n}")
-        if not (np.isfinite(self.start_s) and self.start_s >= 0.0):
-            raise InputError(f"push start must be a time >= 0 s, got {self.start_s}")
-        if not (np.isfinite(self.duration_s) and 0.01 <= self.duration_s <= 600.0):
-            raise InputError(f"push duration must be in [0.01, 600] s, got {self.duration_s}")
-
-    def unit(self) -> np.ndarray:
-        d = np.asarray(self.direction, dtype=float)
-        return d / np.linalg.norm(d)
-
-    def magnitude_n(self, t_s: float) -> float:
-        s = (t_s - self.start_s) / self.duration_s
-        return 0.0 if not 0.0 < s < 1.0 else float(self.peak_n * np.sin(np.pi * s) ** 2)
+from app.control import Controller, ControllerConfig, Reference, TermsTable, reference_from_cmp, variant_switches
+from app.errors import DivergenceError
+from app.robot import ARMS, Robot
+from app.sim import Plant, PushProfile, SensorConfig
 
 
 class Episode(NamedTuple):
@@ -81,12 +40,6 @@ class Episode(NamedTuple):
 TAU_TERM_NAMES = ("tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u")
 
 
-def reference_from_cmp(robot: Robot, cmp: CMP) -> Reference:
-    """The controller's 1 kHz reference table from a CMP."""
-    table = cmp.tabulate(robot.mj_model.opt.timestep)
-    return build_reference(ArmKinematics(robot), table.t_s, table.q_d, table.qd_d, table.qdd_d, table.tau_f)
-
-
 def run_episode(
     robot: Robot,
     reference: Reference,
@@ -98,9 +51,8 @@ def run_episode(
 ) -> Episode:
     """Run the task once with one variant (and optionally a push), recording every tick.
 
-    Each tick the controller writes all its terms into one row of a table, and the plant its
-    measurement into one buffer the controller reads next (the internal ``_step_into`` of each); the
-    Episode's arrays are cut from the table at the end.
+    Each tick the controller writes all its terms into one row of a TermsTable; the Episode's arrays
+    are cut from it at the end.
     """
     config = config.with_variant(variant)
     controller = Controller(robot, reference, config)
@@ -108,63 +60,53 @@ def run_episode(
     meas = plant.reset(reference.q_d[0])
     n = round((duration_s or reference.duration_s) / plant.dt_s)
     nq = robot.n_q
-    t = np.empty(n)
-    rows = np.zeros((n, controller._n_out))  # the terms of every tick (app.fastpath.TERMS_ROWS, wrench, e)
-    measured = np.zeros((n, 3 * nq))  # the measurement each tick started from: q, qd, tau_measured
+    terms = TermsTable.zeros(n, nq)
+    t, q = np.empty(n), np.empty((n, nq))
     tcp = np.zeros((n, 2, 3))
     magnitude = np.zeros(n)
-    now = np.concatenate((meas.q, meas.qd, meas.tau_measured))
-    q_now, qd_now, tau_now = now[:nq], now[nq : 2 * nq], now[2 * nq :]
-    s_u = controller._out_slices[9]
     sites = [robot.tcp_site_id[a] for a in ARMS]
     site_xpos = plant.data.site_xpos
-    all_sites = sites == list(range(len(site_xpos)))  # then the rows are the TCPs, in order
-    arm_index = ARMS.index(push.arm) if push is not None else 0
+    arm = push.arm if push is not None else "left"
     unit = push.unit() if push is not None else np.zeros(3)
     qd_limit = 3.0 * robot.qd_max_rad_s.max()
-    diverged, saturated, pushing = False, 0, False
-    data = plant.data
+    diverged, pushing = False, False
     wall0 = time.perf_counter()
     k = 0
     try:
         for k in range(n):
-            t_k = data.time
-            row = rows[k]
-            saturated += controller._step_into(t_k, q_now, qd_now, tau_now, row)
+            t_k = meas.t_s
+            controller.step_into(terms, k, t_k, meas.q, meas.qd, meas.tau_measured)
             if push is not None:
-                s = (t_k - push.start_s) / push.duration_s
-                m = push.magnitude_n(t_k) if 0.0 < s < 1.0 else 0.0
+                m = push.magnitude_n(t_k)
                 if m != 0.0 or pushing:  # outside the bump the force stays zero: no call needed
-                    plant.set_push(push.arm, unit * m)
+                    plant.set_push(arm, unit * m)
                     pushing = m != 0.0
                 magnitude[k] = m
-            t[k] = t_k
-            measured[k] = now
-            tcp[k] = site_xpos if all_sites else site_xpos[sites]
-            top = plant._step_into(row[s_u], now)
-            if top > qd_limit:
-                raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {data.time:.3f} s")
+            t[k], q[k] = t_k, meas.q
+            tcp[k] = site_xpos[sites]
+            meas = plant.step(terms.tau_u[k])
+            if np.abs(meas.qd).max() > qd_limit:
+                raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
         k = n
     except DivergenceError:
         diverged = True
     wall = time.perf_counter() - wall0
-    rows, measured = rows[:k], measured[:k]
     push_n = np.zeros((k, 2, 3))
     if push is not None:
-        push_n[:, arm_index] = magnitude[:k, None] * unit
-    w = 10 * nq
+        push_n[:, ARMS.index(arm)] = magnitude[:k, None] * unit
+    tau_terms = np.stack([getattr(terms, name)[:k] for name in TAU_TERM_NAMES], axis=1)
     return Episode(
         variant,
         t[:k],
-        rows[:, w + 12 : w + 24].copy(),
+        terms.e_task[:k].copy(),
         push_n,
-        rows[:, w : w + 12].reshape(k, 2, 6).copy(),
+        terms.wrench_est[:k].copy(),
         tcp[:k],
-        rows[:, 5 * nq : 10 * nq].reshape(k, 5, nq).copy(),  # tau_rec, tau_biman, tau_vft, tau_ff, tau_u
-        measured[:, :nq].copy(),
-        rows[:, 4 * nq : 5 * nq].copy(),
+        tau_terms,
+        q[:k],
+        terms.q_d[:k].copy(),
         diverged,
-        saturated,
+        int(terms.saturated[:k].sum()),
         wall,
     )
 

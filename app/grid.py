@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.controller import VFT_TRANSLATIONS, ControllerConfig
-from app.experiment import Episode, PushProfile, metrics, reference_from_cmp, run_episode
+from app.control import VFT_TRANSLATIONS, ControllerConfig, reference_from_cmp
+from app.experiment import Episode, metrics, run_episode
 from app.learning import load_or_learn
 from app.robot import ARMS
+from app.sim import PushProfile
 
 DIRECTIONS: tuple[tuple[float, float, float], ...] = (
     (1.0, 0.0, 0.0),

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg.lapack import dgesv
+from numba import njit
 
 from app.errors import InputError
 from app.robot import ARMS, Robot
@@ -66,31 +66,106 @@ class TaskTarget(NamedTuple):
     w_reld_1: Vec
 
 
-def skew(v: Vec) -> Mat:
-    """S(v): the matrix with S(v) @ u == cross(v, u)."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+@njit(cache=True)
+def matmul(A: Mat, B: Mat) -> Mat:
+    """A B for small dense matrices, as compiled loops.
+
+    The 1 kHz law multiplies 3x3 to 12x12 matrices; numba's ``@`` sends each product to BLAS, whose
+    per-call overhead (about 0.25 us) is several times the arithmetic. These three helpers are the
+    same products written as loops; the tests compare them with numpy's.
+    """
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    out = np.zeros((n, p))
+    for i in range(n):
+        for k in range(m):
+            a = A[i, k]
+            for j in range(p):
+                out[i, j] += a * B[k, j]
+    return out
 
 
+@njit(cache=True)
+def matvec(A: Mat, x: Vec) -> Vec:
+    """A x for a small dense matrix (see matmul)."""
+    n, m = A.shape
+    out = np.zeros(n)
+    for i in range(n):
+        acc = 0.0
+        for k in range(m):
+            acc += A[i, k] * x[k]
+        out[i] = acc
+    return out
+
+
+@njit(cache=True)
+def matTvec(A: Mat, x: Vec) -> Vec:
+    """A^T x for a small dense matrix (see matmul)."""
+    n, m = A.shape
+    out = np.zeros(m)
+    for k in range(n):
+        xk = x[k]
+        for i in range(m):
+            out[i] += A[k, i] * xk
+    return out
+
+
+@njit(cache=True)
 def absolute_position(p_1: Vec, p_2: Vec) -> Vec:
     """Eq. abs_pos: p_abs = (p_1 + p_2) / 2 [m]."""
     return 0.5 * (p_1 + p_2)
 
 
+@njit(cache=True)
+def half_way_rotation(R: Mat) -> Mat:
+    """The principal square root of a rotation: the same axis, half the angle (angle in [0, pi]).
+
+    Through the unit quaternion of R (the largest of its four components first, so it is accurate at
+    every angle), whose square root is (q + 1) / |q + 1| once q is chosen with w >= 0.
+    """
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr >= R[0, 0] and tr >= R[1, 1] and tr >= R[2, 2]:
+        w = 0.5 * np.sqrt(max(1.0 + tr, 0.0))
+        x, y, z = (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)
+    elif R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2]:
+        x = 0.5 * np.sqrt(max(1.0 + R[0, 0] - R[1, 1] - R[2, 2], 0.0))
+        w, y, z = (R[2, 1] - R[1, 2]) / (4 * x), (R[0, 1] + R[1, 0]) / (4 * x), (R[0, 2] + R[2, 0]) / (4 * x)
+    elif R[1, 1] >= R[2, 2]:
+        y = 0.5 * np.sqrt(max(1.0 - R[0, 0] + R[1, 1] - R[2, 2], 0.0))
+        w, x, z = (R[0, 2] - R[2, 0]) / (4 * y), (R[0, 1] + R[1, 0]) / (4 * y), (R[1, 2] + R[2, 1]) / (4 * y)
+    else:
+        z = 0.5 * np.sqrt(max(1.0 - R[0, 0] - R[1, 1] + R[2, 2], 0.0))
+        w, x, y = (R[1, 0] - R[0, 1]) / (4 * z), (R[0, 2] + R[2, 0]) / (4 * z), (R[1, 2] + R[2, 1]) / (4 * z)
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    w += 1.0
+    n = np.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    out = np.empty((3, 3))
+    out[0, 0], out[0, 1], out[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    out[1, 0], out[1, 1], out[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    out[2, 0], out[2, 1], out[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return out
+
+
+@njit(cache=True)
 def absolute_rotation(R_1: Mat, R_2: Mat) -> Mat:
     """Eq. abs_rot: R_abs = R_1 R_k(theta_12 / 2), the half-way rotation from R_1 to R_2."""
-    return R_1 @ pin.exp3(0.5 * pin.log3(R_1.T @ R_2))
+    return matmul(R_1, half_way_rotation(matmul(R_1.T, R_2)))
 
 
+@njit(cache=True)
 def relative_position(p_1: Vec, p_2: Vec) -> Vec:
     """Eq. rel_pos: p_rel = p_2 - p_1, in the world [m]."""
     return p_2 - p_1
 
 
+@njit(cache=True)
 def relative_rotation(R_1: Mat, R_2: Mat) -> Mat:
     """Eq. rel_rot: R_rel^1 = R_2^1 = R_1^T R_2."""
-    return R_1.T @ R_2
+    return matmul(R_1.T, R_2)
 
 
+@njit(cache=True)
 def task_pose(tcp_1: TcpState, tcp_2: TcpState) -> TaskPose:
     """The absolute and relative pose of two TCPs."""
     return TaskPose(
@@ -102,18 +177,9 @@ def task_pose(tcp_1: TcpState, tcp_2: TcpState) -> TaskPose:
     )
 
 
-def jacobian_abs(J_1: Mat, J_2: Mat) -> Mat:
-    """Eq. j_abs: J_abs = [J_1 / 2, J_2 / 2], (6, 2 n_arm)."""
-    return np.hstack((0.5 * J_1, 0.5 * J_2))
-
-
-def jacobian_rel(J_1: Mat, J_2: Mat) -> Mat:
-    """Eq. j_rel: J_rel = [-J_1, J_2], (6, 2 n_arm)."""
-    return np.hstack((-J_1, J_2))
-
-
+@njit(cache=True)
 def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
-    """Eq. bi-man_diff_kin: J = [J_abs; J_rel], (12, 2 n_arm)."""
+    """Eqs. j_abs, j_rel, bi-man_diff_kin: J = [J_abs; J_rel] = [[J_1/2, J_2/2], [-J_1, J_2]], (12, 2 n_arm)."""
     n = J_1.shape[1]
     J = np.empty((12, 2 * n))
     J[:6, :n] = 0.5 * J_1
@@ -123,40 +189,35 @@ def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     return J
 
 
-#: Flat indices of (2,1), (0,2), (1,0) in a 3x3 matrix: vee of a skew-symmetric matrix.
-_VEE_FLAT = np.array([7, 2, 3])
-
-
+@njit(cache=True)
 def cross3(a: Vec, b: Vec) -> Vec:
-    """a x b for 3-vectors (numpy's cross costs tens of microseconds per call; this is the 1 kHz path)."""
+    """a x b for 3-vectors."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise a x b for (n, 3) arrays."""
-    return a[:, (1, 2, 0)] * b[:, (2, 0, 1)] - a[:, (2, 0, 1)] * b[:, (1, 2, 0)]
-
-
+@njit(cache=True)
 def orientation_error(R: Mat, R_d: Mat) -> Vec:
     """The skew-symmetric orientation error 1/2 (S(n) n_d + S(s) s_d + S(a) a_d) (3,).
 
     For a small rotation it is the rotation vector that turns R into R_d, in R's parent frame.
     Computed as vee(M - M^T) / 2 with M = R_d R^T, since sum_i r_i x d_i = vee(sum_i d_i r_i^T - r_i d_i^T).
     """
-    M = R_d @ R.T
-    return 0.5 * (M - M.T).ravel().take(_VEE_FLAT)
+    M = matmul(R_d, R.T)
+    return 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
 
 
+@njit(cache=True)
 def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
     """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad]."""
     e = np.empty(12)
     e[0:3] = target.p_absd - pose.p_abs
     e[3:6] = orientation_error(pose.R_abs, target.R_absd)
-    e[6:9] = pose.R_abs @ target.p_reld_abs - pose.p_rel
-    e[9:12] = pose.R_1 @ orientation_error(pose.R_rel, target.R_reld)
+    e[6:9] = matvec(pose.R_abs, target.p_reld_abs) - pose.p_rel
+    e[9:12] = matvec(pose.R_1, orientation_error(pose.R_rel, target.R_reld))
     return e
 
 
+@njit(cache=True)
 def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
     """Eqs. v_absd and v_reld: v_d (12,) in the world [m/s, rad/s].
 
@@ -175,6 +236,7 @@ def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
 SIGMA_MIN = 0.02
 
 
+@njit(cache=True)
 def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     """x = J^+ b with damped least squares near singularities.
 
@@ -192,9 +254,14 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     Returns:
         x (n,).
     """
+    J = np.ascontiguousarray(J)
+    b = np.ascontiguousarray(b)
     if J.shape[0] == J.shape[1]:
-        _, _, x, info = dgesv(J, b)  # LAPACK directly: a fraction of np.linalg.solve's overhead
-        if info == 0 and sigma_min * sigma_min * float(x @ x) <= float(b @ b):  # NaN fails this test too
+        try:
+            x = np.linalg.solve(J, b)
+        except Exception:
+            x = np.full(J.shape[1], np.inf)
+        if sigma_min * sigma_min * (x @ x) <= b @ b:  # NaN fails this test too
             return x
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     s_last = s[-1]
@@ -232,30 +299,24 @@ class ArmKinematics:
         """Both TCPs at configuration q (n_q,): (left, right), Jacobians world-aligned (6, n_arm)."""
         if check:
             q = self.robot.check_q(q)
+        pin.computeJointJacobians(self.model, self.data, q)
+        return self.read_tcps()
+
+    def read_tcps(self) -> tuple[TcpState, TcpState]:
+        """Both TCPs from the joint placements and Jacobians already in ``data`` (after
+        ``computeJointJacobians``, or ``crba`` in the WORLD convention, which computes both)."""
         model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q)
-        pin.updateFramePlacements(model, data)
         out = []
-        for frame, sl in zip(self._frames, self._slices, strict=False):
-            oMf = data.oMf[frame]
-            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:, sl]
-            out.append(TcpState(oMf.translation.copy(), oMf.rotation.copy(), J))
+        for frame, sl in zip(self._frames, self._slices, strict=True):
+            T = pin.updateFramePlacement(model, data, frame).homogeneous
+            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+            out.append(TcpState(T[:3, 3].copy(), T[:3, :3].copy(), np.ascontiguousarray(J[:, sl])))
         return out[0], out[1]
 
     def task(self, q: Vec, check: bool = True) -> tuple[TaskPose, Mat, tuple[TcpState, TcpState]]:
         """The task pose, the 12 x n_q task Jacobian and both TCP states at q."""
         tcp = self.tcp_states(q, check)
         return task_pose(*tcp), task_jacobian(tcp[0].J, tcp[1].J), tcp
-
-
-def check_finite(name: str, value: Vec, shape: tuple[int, ...]) -> Vec:
-    """Return value as a float array of the given shape, or raise InputError."""
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != shape:
-        raise InputError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"{name} must be finite")
-    return arr
 
 
 def nullspace_step(J: Mat, qd_0: Vec) -> Vec:

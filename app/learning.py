@@ -20,38 +20,14 @@ import numpy as np
 import pinocchio as pin
 
 from app.cmp import CMP
-from app.errors import InputError, StorageError
+from app.cmp.store import cmp_filename, data_dir, load_stored
+from app.errors import InputError
 from app.kinematics import ArmKinematics, solve_ik_trajectory
-from app.robot import Robot, RobotConfig
+from app.robot import DEFAULT_LOAD_KG, Robot, RobotConfig
 from app.sim import Plant
 from app.trajectory import TaskSpec, task_targets
 
-REPO_DIR = Path(__file__).resolve().parent.parent
-DATA_ENV = "BIMANUAL_CMP_DATA"
-
 Progress = Callable[[int, int], None]
-
-
-def data_dir(override: str | os.PathLike[str] | None = None) -> Path:
-    """The data folder: the override, else $BIMANUAL_CMP_DATA, else ``<repo>/data``; created if missing.
-
-    Raises:
-        StorageError: the folder cannot be created or written.
-    """
-    path = Path(override or os.environ.get(DATA_ENV) or REPO_DIR / "data").expanduser()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as exc:
-        raise StorageError(f"data folder {path} is not writable: {exc.strerror or exc}") from exc
-    return path
-
-
-def cmp_filename(load_kg: float, redundant: bool) -> str:
-    """The stored CMP's file name for a load and an arm variant."""
-    return f"cmp_{'7dof' if redundant else '6dof'}_{load_kg:.2f}kg.npz"
 
 
 @dataclass(frozen=True)
@@ -201,26 +177,23 @@ def learn_cmp(
 
 
 def load_or_learn(
-    load_kg: float = 2.5,
+    load_kg: float = DEFAULT_LOAD_KG,
     redundant: bool = False,
     folder: str | os.PathLike[str] | None = None,
     progress: Progress | None = None,
     relearn: bool = False,
 ) -> tuple[Robot, CMP, Path]:
-    """The stored CMP for a load, learned (and saved) first if there is none.
+    """The stored CMP for a load (app.cmp.store), learned and saved first if there is none.
 
-    A stored file made for another model is refused by CMP.load; it is then relearned and the old
-    file kept beside the new one with a ``.stale`` suffix, never overwritten silently.
+    A stored file that is refused (corrupt, or made for another model) is moved aside by
+    ``load_stored`` and learned anew; it is never overwritten.
     """
     robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
     path = data_dir(folder) / cmp_filename(load_kg, redundant)
-    if path.exists() and not relearn:
-        try:
-            return robot, CMP.load(path, expected_model_hash=robot.model_hash), path
-        except Exception as exc:  # corrupt or stale: keep it for inspection, learn anew
-            stale = path.with_suffix(path.suffix + ".stale")
-            os.replace(path, stale)
-            print(f"stored CMP {path.name} refused ({exc}); moved to {stale.name} and relearning")
+    if not relearn:
+        stored = load_stored(path, robot)
+        if stored is not None:
+            return robot, stored, path
     cmp, _ = learn_cmp(robot, LearnConfig(), progress)
     cmp.save(path)
     return robot, cmp, path

@@ -14,10 +14,11 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from app.controller import ControllerConfig
-from app.experiment import Episode, PushProfile, reference_from_cmp, run_experiment
+from app.control import ControllerConfig, reference_from_cmp
+from app.experiment import Episode, run_experiment
 from app.learning import load_or_learn
 from app.robot import ARMS
+from app.sim import PushProfile
 
 #: Table I of the paper (errors at the maximum perturbation); None where the paper has "/".
 PAPER_TABLE_I: dict[str, dict[str, float | None]] = {

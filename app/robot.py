@@ -30,7 +30,9 @@ JOINT_NAMES_7 = ("a1", "a2", "e1", "a3", "a4", "a5", "a6")
 LOCKED_JOINT = "e1"
 #: The LWR-4's joint velocity limits [rad/s] (KUKA: 110, 110, 128, 128, 204, 184, 184 deg/s).
 QD_MAX_7_RAD_S = np.deg2rad(np.array([110.0, 110.0, 128.0, 128.0, 204.0, 184.0, 184.0]))
+#: The paper's load per arm [kg], and the largest this model accepts.
 DEFAULT_LOAD_KG = 2.5
+MAX_LOAD_KG = 10.0
 
 
 @dataclass(frozen=True)
@@ -48,8 +50,8 @@ class RobotConfig:
     scene_path: Path = field(default=SCENE_PATH)
 
     def __post_init__(self) -> None:
-        if not np.isfinite(self.load_kg) or not 0.0 <= self.load_kg <= 10.0:
-            raise InputError(f"load_kg must be a finite mass in [0, 10] kg, got {self.load_kg!r}")
+        if not np.isfinite(self.load_kg) or not 0.0 <= self.load_kg <= MAX_LOAD_KG:
+            raise InputError(f"load_kg must be a finite mass in [0, {MAX_LOAD_KG:g}] kg, got {self.load_kg!r}")
         if not Path(self.scene_path).is_file():
             raise InputError(f"scene file not found: {self.scene_path}")
 
@@ -81,6 +83,8 @@ def load_scene_spec(config: RobotConfig) -> mujoco.MjSpec:
         for arm in ARMS:
             spec.delete(spec.joint(f"{arm}/{LOCKED_JOINT}"))
             spec.delete(spec.actuator(f"{arm}/{LOCKED_JOINT}"))
+            spec.delete(spec.sensor(f"{arm}/{LOCKED_JOINT}"))
+            spec.delete(spec.site(f"{arm}/{LOCKED_JOINT}_torque"))
         keep = [i for i, j in enumerate(JOINT_NAMES_7) if j != LOCKED_JOINT]
         home = home[:, keep]
     spec.key("home").qpos = home.ravel().tolist()

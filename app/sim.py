@@ -1,36 +1,29 @@
-"""The plant: MuJoCo stepping at 1 kHz, pushes, emulated joint torque sensors, divergence detection.
+"""The plant: MuJoCo stepping at 1 kHz, pushes, MuJoCo's own joint torque sensors, divergence detection.
 
 This module is the only owner of ``MjData``. The controller never sees it: it gets a ``Measurement``
 (what the LWR-4's own controller sees: q, qd, link-side joint torques, time) and returns torques.
 
-Torque sensing (the LWR-4 has a link-side torque sensor in every joint): after a step, MuJoCo's
-``mj_rnePostConstraint`` gives ``cfrc_int``, the spatial force each body receives from its parent,
-expressed about the centre of mass of its kinematic tree. The torque that joint j transmits to its
-child body is the joint axis dotted with that torque moved to the joint anchor. It excludes what
-happens on the motor side (rotor inertia, viscous friction), as a link-side sensor does. The reading
-describes the state the step started from (it is read between MuJoCo's forward dynamics and its
-integration), so it is one tick old, as a sampled sensor would be.
+Torque sensing: the model declares one ``<torque>`` sensor per joint (models/lwr4/lwr4.xml), at a site
+on the joint's anchor in the child body whose z axis is the joint axis. The sensor reads the torque the
+parent exerts on the child's subtree there, in the site frame, so its z component is the torque the
+joint transmits to its link: it excludes the motor side (rotor inertia, viscous friction), as a
+link-side sensor does. ``mj_step`` computes sensors before it integrates, so the reading after a step
+describes the state the step started from: one tick old, as a sampled sensor would be.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
 from app.errors import DivergenceError, InputError
-from app.kinematics import cross3, cross_rows
+from app.kinematics import cross3
 from app.robot import ARMS, Robot, check_arm
 
-_INSTABILITY_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADCTRL,
-)
 #: Pushes above this magnitude are refused [N] (a person pushes a robot with tens of newtons).
 MAX_PUSH_N = 200.0
 
@@ -46,46 +39,84 @@ class Measurement(NamedTuple):
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Torque sensor emulation.
+    """Torque sensor emulation, as on the real robot.
 
     Args:
         noise_std_nm: standard deviation of white noise added to each joint torque [Nm].
+        bias_nm: a constant offset added to each joint torque [Nm].
         cutoff_hz: first-order low-pass cut-off [Hz]; 0 disables the filter.
         seed: seed of the noise generator.
     """
 
     noise_std_nm: float = 0.0
+    bias_nm: float = 0.0
     cutoff_hz: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.noise_std_nm) and 0.0 <= self.noise_std_nm <= 10.0):
+        if not (math.isfinite(self.noise_std_nm) and 0.0 <= self.noise_std_nm <= 10.0):
             raise InputError(f"noise_std_nm must be in [0, 10] Nm, got {self.noise_std_nm}")
-        if not (np.isfinite(self.cutoff_hz) and 0.0 <= self.cutoff_hz <= 500.0):
+        if not (math.isfinite(self.bias_nm) and abs(self.bias_nm) <= 10.0):
+            raise InputError(f"bias_nm must be in [-10, 10] Nm, got {self.bias_nm}")
+        if not (math.isfinite(self.cutoff_hz) and 0.0 <= self.cutoff_hz <= 500.0):
             raise InputError(f"cutoff_hz must be in [0, 500] Hz, got {self.cutoff_hz}")
 
+    @property
+    def ideal(self) -> bool:
+        return self.noise_std_nm == 0.0 and self.bias_nm == 0.0 and self.cutoff_hz == 0.0
 
-def link_side_joint_torques(
-    axis_world: np.ndarray,
-    anchor_world: np.ndarray,
-    cfrc_int: np.ndarray,
-    reference_point_world: np.ndarray,
-) -> np.ndarray:
-    """Torque each joint transmits to its child body [Nm].
+
+@dataclass(frozen=True)
+class PushProfile:
+    """A smooth force bump F(t) = peak sin^2(pi (t - start) / duration) along a world direction.
+
+    The defaults are the paper's experiment: 20 N on the left TCP along +y, 7 s into the task, for 4 s.
 
     Args:
-        axis_world: joint axes (n, 3), unit vectors in the world.
-        anchor_world: joint anchors (n, 3) [m].
-        cfrc_int: the child bodies' interaction spatial forces (n, 6): [torque; force] about
-            ``reference_point_world``.
-        reference_point_world: the point each cfrc_int row is expressed about (n, 3) [m].
-
-    Returns:
-        (n,) the torques along the joint axes.
+        arm: "left" or "right".
+        direction: world direction (normalised here).
+        peak_n: peak force [N]; 0 means no push.
+        start_s: start time [s].
+        duration_s: length of the bump [s].
     """
-    torque_ref, force = cfrc_int[:, :3], cfrc_int[:, 3:]
-    torque_anchor = torque_ref + cross_rows(reference_point_world - anchor_world, force)
-    return np.einsum("ij,ij->i", axis_world, torque_anchor)
+
+    arm: str = "left"
+    direction: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    peak_n: float = 20.0
+    start_s: float = 7.0
+    duration_s: float = 4.0
+
+    def __post_init__(self) -> None:
+        check_arm(self.arm)
+        d = np.asarray(self.direction, dtype=float)
+        if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
+            raise InputError(f"push direction must be three finite numbers, not all zero; got {self.direction!r}")
+        if not (math.isfinite(self.peak_n) and 0.0 <= self.peak_n <= MAX_PUSH_N):
+            raise InputError(f"push peak must be in [0, {MAX_PUSH_N:.0f}] N, got {self.peak_n}")
+        if not (math.isfinite(self.start_s) and 0.0 <= self.start_s <= MAX_PUSH_START_S):
+            raise InputError(f"push start must be a time in [0, {MAX_PUSH_START_S:g}] s, got {self.start_s}")
+        if not (math.isfinite(self.duration_s) and 0.01 <= self.duration_s <= 600.0):
+            raise InputError(f"push duration must be in [0.01, 600] s, got {self.duration_s}")
+
+    def unit(self) -> np.ndarray:
+        d = np.asarray(self.direction, dtype=float)
+        return d / np.linalg.norm(d)
+
+    def magnitude_n(self, t_s: float) -> float:
+        s = (t_s - self.start_s) / self.duration_s
+        return 0.0 if not 0.0 < s < 1.0 else float(self.peak_n * np.sin(np.pi * s) ** 2)
+
+
+#: The latest start of a scripted push [s] (a task lasts tens of seconds; the live demo loops it).
+MAX_PUSH_START_S = 3600.0
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """The same selection as a slice where the indices are evenly spaced (a slice reads faster)."""
+    steps = np.diff(index)
+    if len(index) > 1 and steps[0] > 0 and (steps == steps[0]).all():
+        return slice(int(index[0]), int(index[-1]) + 1, int(steps[0]))
+    return index
 
 
 def push_wrench_at_com(force_world_n: np.ndarray, point_world_m: np.ndarray, com_world_m: np.ndarray) -> np.ndarray:
@@ -94,11 +125,7 @@ def push_wrench_at_com(force_world_n: np.ndarray, point_world_m: np.ndarray, com
 
 
 class Plant:
-    """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time.
-
-    ``step`` runs its arithmetic (pushes, sensors, checks) in compiled kernels (app.fastpath) where
-    numba is available; ``_step_reference`` is the same step written with numpy, the kernels' reference.
-    """
+    """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time with ``mj_step``."""
 
     def __init__(self, robot: Robot, sensor: SensorConfig | None = None) -> None:
         self.robot = robot
@@ -107,18 +134,22 @@ class Plant:
         self.sensor = sensor or SensorConfig()
         self.dt_s = float(self.model.opt.timestep)
         m = self.model
-        self._joint_ids = robot.joint_ids
-        self._child_bodies = m.jnt_bodyid[self._joint_ids]
-        self._tree_roots = m.body_rootid[self._child_bodies]
-        self._qpos_adr = m.jnt_qposadr[self._joint_ids]
-        self._dof_adr = robot.dof_ids
+        self._qpos_adr = _as_slice(m.jnt_qposadr[robot.joint_ids])
+        self._dof_adr = _as_slice(robot.dof_ids)
+        # the z component of each joint's torque sensor (its site's z axis is the joint axis)
+        self._sensor_z = _as_slice(np.array([m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]))
         self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
+        self._warning_counts = self.data.warning.number  # a view: MjData's arrays live as long as it does
+        self._warned = 0
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
+        self._pushing = False
+        self._pushed = False  # whether xfrc_applied holds a push from the last step
         self._rng = np.random.default_rng(self.sensor.seed)
+        self._ideal = self.sensor.ideal
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * self.sensor.cutoff_hz * self.dt_s)
         self._tau_filtered: np.ndarray | None = None
         self._tau_last = np.zeros(robot.n_q)
-        self._fast = _FastPlant.create(self)
         self.reset()
 
     # -- state -------------------------------------------------------------------------------------
@@ -128,10 +159,12 @@ class Plant:
         if q is not None:
             self.data.qpos[self._qpos_adr] = self.robot.check_q(q)
         self.clear_pushes()
+        self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
+        self._warned = int(self._warning_counts.sum())
         # at rest the sensors read the static torques (gravity of links and load)
-        self._tau_last = self.data.qfrc_bias[self._dof_adr].copy()
         self._tau_filtered = None
+        self._tau_last = self._sensed(self.data.qfrc_bias[self._dof_adr].copy())
         return self.measure()
 
     @property
@@ -140,12 +173,8 @@ class Plant:
 
     def measure(self) -> Measurement:
         """The controller's view of the current state."""
-        return Measurement(
-            self.t_s,
-            self.data.qpos[self._qpos_adr].copy(),
-            self.data.qvel[self._dof_adr].copy(),
-            self._tau_last.copy(),
-        )
+        d = self.data
+        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last.copy())
 
     # -- pushes ------------------------------------------------------------------------------------
     def set_push(self, arm: str, force_world_n: np.ndarray, point_local_m: np.ndarray | None = None) -> None:
@@ -155,25 +184,21 @@ class Plant:
         """
         i = ARMS.index(check_arm(arm))
         f = np.asarray(force_world_n, dtype=float)
-        if f.shape != (3,):
+        if f.shape != (3,) or not np.isfinite(f).all():
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
-        fx, fy, fz = f.tolist()
-        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-            raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
-        # clear of the limit the squared sum decides; near it, the norm as the message states it
-        if fx * fx + fy * fy + fz * fz > _NEAR_MAX_PUSH_SQ and np.linalg.norm(f) > MAX_PUSH_N:
-            raise InputError(f"push force {np.linalg.norm(f):.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        if point_local_m is None:
-            self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
-            return
-        p = np.asarray(point_local_m, dtype=float)
-        if p.shape != (3,) or not np.all(np.isfinite(p)) or np.linalg.norm(p) > 0.5:
+        norm = float(np.linalg.norm(f))
+        if norm > MAX_PUSH_N:
+            raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
+        p = np.zeros(3) if point_local_m is None else np.asarray(point_local_m, dtype=float)
+        if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
             raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
         self._push[i, :3] = f
         self._push[i, 3:] = p
+        self._pushing = bool(self._push[:, :3].any())
 
     def clear_pushes(self) -> None:
-        self._push[:, :3] = 0.0
+        self._push[:] = 0.0
+        self._pushing = False
         self.data.xfrc_applied[:] = 0.0
 
     def push_force_n(self, arm: str) -> np.ndarray:
@@ -181,6 +206,7 @@ class Plant:
         return self._push[ARMS.index(check_arm(arm)), :3].copy()
 
     def _apply_pushes(self) -> None:
+        """Write the pushes into ``xfrc_applied`` at the bodies' current placement."""
         d = self.data
         for body, push in zip(self._flange_bodies, self._push, strict=True):
             f = push[:3]
@@ -192,124 +218,43 @@ class Plant:
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:
-        """Apply the joint torques [Nm] for one tick and return the new measurement.
+        """Apply the joint torques [Nm] for one tick (``mj_step``) and return the new measurement.
 
         Raises:
-            DivergenceError: the state became non-finite or MuJoCo reported an instability.
+            DivergenceError: a non-finite command, a non-finite state or an instability MuJoCo reported.
         """
-        if self._fast is None:
-            return self._step_reference(tau_u)
-        out = np.empty(self._fast.out_size)
-        self._step_into(tau_u, out)
-        s_q, s_qd, s_tau = self._fast.out_slices
-        return Measurement(self.data.time, out[s_q], out[s_qd], out[s_tau])
-
-    def _step_into(self, tau_u: np.ndarray, out: np.ndarray) -> float:
-        """``step`` with the measurement [q, qd, tau_measured] written into out; returns max |qd|."""
-        fast = self._fast
-        if fast is None or type(tau_u) is not np.ndarray or tau_u.shape != fast.ctrl_shape:
-            meas = self._step_reference(tau_u)
-            n = self.robot.n_q
-            out[:n], out[n : 2 * n], out[2 * n :] = meas.q, meas.qd, meas.tau_measured
-            return float(np.abs(meas.qd).max())
-        fp, model, d = fast.fastpath, self.model, self.data
-        if not fp.plant_pre(tau_u, *fast.pre_args):
-            raise DivergenceError(f"non-finite torque command at t = {d.time:.3f} s")
-        mujoco.mj_forward(model, d)
-        mujoco.mj_rnePostConstraint(model, d)
-        mujoco.mj_implicit(model, d)
-        if fast.filtered:
-            top = fp.plant_post(*fast.post_args, fast.tau_raw, out)
-        else:
-            top = fp.plant_post(*fast.post_args, self._tau_last, out)
-        if top < 0.0:
-            raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s")
-        if fast.filtered:
-            s_tau = fast.out_slices[2]
-            self._tau_last = self._filter(out[s_tau].copy())
-            out[s_tau] = self._tau_last
-        return top
-
-    def _step_reference(self, tau_u: np.ndarray) -> Measurement:
-        """``step`` written with numpy: the reference of the compiled kernels."""
         d = self.data
-        if not np.all(np.isfinite(tau_u)):
-            raise DivergenceError(f"non-finite torque command at t = {d.time:.3f} s")
         d.ctrl[:] = tau_u  # motors clip to their ctrlrange (the LWR-4 torque limits)
-        self._apply_pushes()
-        warnings_before = sum(d.warning[w].number for w in _INSTABILITY_WARNINGS)
-        # mj_step split in two, so the sensors see one consistent state: forward dynamics, the sensor
-        # read-out of that state, then the integration step (implicitfast)
-        mujoco.mj_forward(self.model, d)
-        mujoco.mj_rnePostConstraint(self.model, d)
-        tau = link_side_joint_torques(
-            d.xaxis[self._joint_ids],
-            d.xanchor[self._joint_ids],
-            d.cfrc_int[self._child_bodies],
-            d.subtree_com[self._tree_roots],
-        )
-        mujoco.mj_implicit(self.model, d)
-        if sum(d.warning[w].number for w in _INSTABILITY_WARNINGS) != warnings_before or not np.isfinite(d.qvel).all():
-            raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s")
-        self._tau_last = self._filter(tau)
-        return self.measure()
+        if self._pushing or self._pushed:
+            self._apply_pushes()
+            self._pushed = self._pushing
+        mujoco.mj_step(self.model, d)
+        # MuJoCo warns (and resets the state) on a non-finite or huge command, velocity, position or
+        # acceleration; this plant has no contacts, so any warning at all is a fault
+        warned = int(self._warning_counts.sum())
+        if warned != self._warned:
+            self._warned = warned
+            raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")
+        tau = d.sensordata[self._sensor_z].copy()
+        self._tau_last = tau if self._ideal else self._sensed(tau)
+        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last)
 
-    def _filter(self, tau: np.ndarray) -> np.ndarray:
+    def _warning_names(self) -> str:
+        return ", ".join(mujoco.mjtWarning(i).name for i, n in enumerate(self._warning_counts) if n > 0)
+
+    def _sensed(self, tau: np.ndarray) -> np.ndarray:
+        """The sensor's non-idealities: bias, noise, then the low-pass filter."""
         s = self.sensor
+        if s.bias_nm != 0.0:
+            tau = tau + s.bias_nm
         if s.noise_std_nm > 0.0:
             tau = tau + s.noise_std_nm * self._rng.standard_normal(tau.shape)
         if s.cutoff_hz <= 0.0:
             return tau
-        alpha = 1.0 - np.exp(-2.0 * np.pi * s.cutoff_hz * self.dt_s)
-        self._tau_filtered = (
-            tau if self._tau_filtered is None else self._tau_filtered + alpha * (tau - self._tau_filtered)
-        )
+        f = self._tau_filtered
+        self._tau_filtered = tau if f is None else f + self._alpha * (tau - f)
         return self._tau_filtered
 
     # -- read-outs for logs and the scene (not for the controller) -----------------------------------
     def tcp_positions_m(self) -> dict[str, np.ndarray]:
         return {a: self.data.site_xpos[self.robot.tcp_site_id[a]].copy() for a in ARMS}
-
-
-#: Below this squared magnitude [N^2] a push is within MAX_PUSH_N whatever the rounding of its norm.
-_NEAR_MAX_PUSH_SQ = (MAX_PUSH_N * (1.0 - 1e-9)) ** 2
-
-
-class _FastPlant:
-    """The views into MjData and the index tables the compiled step reads (see app.fastpath)."""
-
-    @staticmethod
-    def create(plant: Plant) -> _FastPlant | None:
-        from app import fastpath
-
-        return _FastPlant(plant, fastpath) if fastpath.AVAILABLE else None
-
-    def __init__(self, plant: Plant, fastpath: Any) -> None:
-        d = plant.data
-        self.fastpath = fastpath
-        # MjData's arrays are allocated once: these views stay valid for the plant's life
-        self.ctrl, self.xfrc, self.xpos, self.xmat, self.xipos = d.ctrl, d.xfrc_applied, d.xpos, d.xmat, d.xipos
-        self.xaxis, self.xanchor, self.cfrc_int, self.subtree_com = d.xaxis, d.xanchor, d.cfrc_int, d.subtree_com
-        self.qpos, self.qvel = d.qpos, d.qvel
-        self.warn = d.warning.number
-        self.ctrl_shape = d.ctrl.shape
-        self.idx = np.array(
-            [plant._joint_ids, plant._child_bodies, plant._tree_roots, plant._qpos_adr, plant._dof_adr], dtype=np.int64
-        )
-        self.bodies = np.array([*plant._flange_bodies, *(int(w) for w in _INSTABILITY_WARNINGS)], dtype=np.int64)
-        self.state = np.zeros(1)  # the warning count before the step
-        s = plant.sensor
-        self.filtered = s.noise_std_nm > 0.0 or s.cutoff_hz > 0.0
-        n = plant.robot.n_q
-        self.tau_raw = np.zeros(n)
-        self.out_size = 3 * n
-        self.out_slices = (slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n))
-        # the kernels' arguments after the torque command (plant_pre) and before the outputs (plant_post)
-        self.pre_args: tuple[np.ndarray, ...] = (
-            *(self.ctrl, self.xfrc, self.xpos, self.xmat, self.xipos),
-            *(plant._push, self.bodies, self.warn, self.state),
-        )
-        self.post_args: tuple[np.ndarray, ...] = (
-            *(self.xaxis, self.xanchor, self.cfrc_int, self.subtree_com, self.qpos, self.qvel),
-            *(self.idx, self.bodies, self.warn, self.state),
-        )

@@ -49,6 +49,6 @@ def short_cmp(robot: Robot):  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="session")
 def short_reference(robot: Robot, short_cmp):  # type: ignore[no-untyped-def]
-    from app.experiment import reference_from_cmp
+    from app.control import reference_from_cmp
 
     return reference_from_cmp(robot, short_cmp[0])

@@ -7,10 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.controller import ControllerConfig, Gains
-from app.experiment import PushProfile, metrics, reference_from_cmp, run_episode
+from app.control import ControllerConfig, Gains, reference_from_cmp
+from app.experiment import metrics, run_episode
 from app.learning import LearnConfig, learn_cmp
 from app.robot import Robot, RobotConfig
+from app.sim import PushProfile
 from app.trajectory import TaskSpec
 
 DURATION_S = 6.0

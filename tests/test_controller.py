@@ -1,32 +1,38 @@
-"""The controller's terms, switches, gains and the load re-expression."""
+"""The control law (app.control): each term against an independent computation, switches, gains."""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 import pytest
 
-from app.controller import (
+from app.control import (
+    GAIN_LIMITS,
     VARIANTS,
     Controller,
     ControllerConfig,
     Gains,
-    expected_load_torque,
+    Reference,
     variant_switches,
 )
+from app.control.laws import displacement_translation, expected_load_torque
 from app.errors import InputError, UnknownNameError
-from app.kinematics import ArmKinematics
+from app.kinematics import ArmKinematics, task_jacobian
 from app.robot import ARMS, Robot
+from app.sim import Plant
 
 
-def test_each_variant_switches_its_terms(robot: Robot, short_reference) -> None:  # type: ignore[no-untyped-def]
-    ref = short_reference
+def _off_reference_state(robot: Robot, ref: Reference) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
     k = len(ref.t_s) // 2
     q = ref.q_d[k] + 0.02  # off the reference, so every feedback term is active
-    qd = np.full(robot.n_q, 0.1)
-    tau_m = np.full(robot.n_q, 1.0)
+    return float(ref.t_s[k]), q, np.full(robot.n_q, 0.1), np.full(robot.n_q, 1.0)
+
+
+def test_each_variant_switches_its_terms(robot: Robot, short_reference: Reference) -> None:
+    t, q, qd, tau_m = _off_reference_state(robot, short_reference)
     for name, switches in VARIANTS.items():
-        c = Controller(robot, ref, ControllerConfig(switches=switches)).step(ref.t_s[k], q, qd, tau_m)
+        c = Controller(robot, short_reference, ControllerConfig(switches=switches)).step(t, q, qd, tau_m)
         assert np.any(c.tau_rec != 0) == switches.tau_rec, name
         assert np.any(c.tau_biman != 0) == switches.tau_biman, name
         assert np.any(c.tau_vft != 0) == switches.tau_vft, name
@@ -34,6 +40,70 @@ def test_each_variant_switches_its_terms(robot: Robot, short_reference) -> None:
         np.testing.assert_allclose(
             c.tau_u, np.clip(c.tau_impedance + c.f_dyn + c.tau_ff, -robot.tau_max_nm, robot.tau_max_nm)
         )
+
+
+def test_f_dyn_and_the_expected_torque_are_pinocchios_rnea(robot: Robot, short_reference: Reference) -> None:
+    # Independent: pinocchio's rnea at the reference acceleration (f_dyn, plus the joints' viscous
+    # friction) and, on the first tick (no acceleration estimate yet), at zero acceleration.
+    ref = short_reference
+    t, q, qd, tau_m = _off_reference_state(robot, ref)
+    k = ref.row(t)
+    data = robot.pin_model.createData()
+    config = ControllerConfig(switches=VARIANTS["entire"], expected_torque="recorded")
+    c = Controller(robot, ref, config).step(t, q, qd, tau_m)
+    f_dyn = pin.rnea(robot.pin_model, data, q, qd, ref.qdd_d[k]) + robot.damping * qd
+    np.testing.assert_allclose(c.f_dyn, f_dyn, atol=1e-10)
+    expected = pin.rnea(robot.pin_model, data, q, qd, np.zeros(robot.n_q)) + ref.tau_rec[k]
+    np.testing.assert_allclose(c.tau_expected, expected, atol=1e-10)
+    np.testing.assert_allclose(c.dtau, expected - tau_m, atol=1e-10)
+
+
+def test_tau_biman_is_the_task_jacobian_transpose_of_the_task_force(robot: Robot, short_reference: Reference) -> None:
+    # Independent: the task Jacobian by central finite differences of the TCP positions (rows of
+    # position), and J^T (K e + D e_dot) with e_dot from it.
+    ref = short_reference
+    t, q, qd, tau_m = _off_reference_state(robot, ref)
+    gains = Gains()
+    c = Controller(robot, ref, ControllerConfig(switches=VARIANTS["biman"], gains=gains)).step(t, q, qd, tau_m)
+    kin = ArmKinematics(robot)
+    J = task_jacobian(*(tcp.J for tcp in kin.tcp_states(q)))
+    h = 1e-6
+    J_fd = np.empty((12, robot.n_q))
+    for j in range(robot.n_q):
+        dq = np.zeros(robot.n_q)
+        dq[j] = h
+        (a1, a2), (b1, b2) = kin.tcp_states(q + dq), kin.tcp_states(q - dq)
+        J_fd[0:3, j] = (0.5 * (a1.p + a2.p) - 0.5 * (b1.p + b2.p)) / (2 * h)
+        J_fd[6:9, j] = ((a2.p - a1.p) - (b2.p - b1.p)) / (2 * h)
+    np.testing.assert_allclose(J[[0, 1, 2, 6, 7, 8]], J_fd[[0, 1, 2, 6, 7, 8]], atol=1e-7)
+    k = ref.row(t)
+    e_dot = ref.v_d[k] - J @ qd
+    force = gains.K_task() * c.e_task + gains.D_task() * e_dot
+    np.testing.assert_allclose(c.tau_biman, J.T @ force, atol=1e-9)
+
+
+def test_the_estimate_recovers_a_known_static_push_and_tau_vft_copies_it(
+    robot: Robot, short_reference: Reference
+) -> None:
+    # Independent: a known force on the plant at rest; the controller's estimate from the sensors must
+    # return it, and tau_vft must be the other arm's J^T of it.
+    ref = short_reference
+    plant = Plant(robot)
+    q = ref.q_d[0].copy()
+    plant.reset(q)
+    force = np.array([4.0, 12.0, -3.0])
+    plant.set_push("left", force)
+    data = plant.data
+    meas = plant.measure()
+    for _ in range(4000):  # stiff PD with the plant's own gravity: settles under the push
+        meas = plant.step(600.0 * (q - meas.q) - 60.0 * meas.qd + data.qfrc_bias[robot.dof_ids])
+    assert np.abs(meas.qd).max() < 1e-6
+    c = Controller(robot, ref, ControllerConfig(switches=VARIANTS["vft"])).step(0.0, meas.q, meas.qd, meas.tau_measured)
+    # at rest the posture-mode expected torque is the loaded plant's gravity up to the load's lever
+    np.testing.assert_allclose(c.wrench_est[0, :3], force, atol=0.05)
+    assert np.linalg.norm(c.wrench_est[1, :3]) < 0.05
+    tcps = ArmKinematics(robot).tcp_states(meas.q)
+    np.testing.assert_allclose(c.tau_vft[robot.arm_slice("right")], tcps[1].J.T @ c.wrench_est[0], atol=1e-9)
 
 
 def test_unknown_variant_and_bad_gains_are_refused() -> None:
@@ -45,19 +115,40 @@ def test_unknown_variant_and_bad_gains_are_refused() -> None:
         Gains(K_rel_pos_n_per_m=-5.0)
     with pytest.raises(InputError):
         Gains(K_abs_pos_n_per_m=1e9)
+    with pytest.raises(InputError, match="K_q"):
+        Gains(K_q_nm_per_rad=True)  # a bool is not a gain
+    with pytest.raises(InputError, match="damping_ratio"):
+        Gains(damping_ratio=0.0)  # the floor keeps the joints damped
+    with pytest.raises(UnknownNameError, match="K_q_nm_per_rad"):
+        Gains().updated(K_q=30.0)
     with pytest.raises(UnknownNameError):
         ControllerConfig(expected_torque="guess")  # type: ignore[arg-type]
 
 
-def test_torque_commands_respect_the_lwr4_limits(robot: Robot, short_reference) -> None:  # type: ignore[no-untyped-def]
+def test_gain_limits_cover_every_field_and_contain_the_defaults() -> None:
+    defaults = Gains()
+    assert list(GAIN_LIMITS) == list(defaults.__dataclass_fields__)
+    for name, limit in GAIN_LIMITS.items():
+        assert limit.low <= getattr(defaults, name) <= limit.high, name
+        Gains().updated(**{name: limit.high})  # the bounds themselves are accepted
+    assert GAIN_LIMITS["K_q_nm_per_rad"].low > 0 and GAIN_LIMITS["damping_ratio"].low > 0
+
+
+def test_torque_commands_respect_the_lwr4_limits(robot: Robot, short_reference: Reference) -> None:
     ref = short_reference
     c = Controller(robot, ref).step(0.0, ref.q_d[0] + 1.0, np.zeros(robot.n_q), np.zeros(robot.n_q))
     assert c.saturated and np.all(np.abs(c.tau_u) <= robot.tau_max_nm)
 
 
+def test_a_state_of_the_wrong_shape_is_refused(robot: Robot, short_reference: Reference) -> None:
+    c = Controller(robot, short_reference)
+    with pytest.raises(InputError, match="shape"):
+        c.step(0.0, np.zeros(3), np.zeros(robot.n_q), np.zeros(robot.n_q))
+
+
 def test_the_reexpressed_load_torque_matches_the_plant_gravity_at_another_posture(
-    robot: Robot, short_reference
-) -> None:  # type: ignore[no-untyped-def]
+    robot: Robot, short_reference: Reference
+) -> None:
     # Independent: MuJoCo's gravity of the loaded plant minus pinocchio's gravity of the bare arms is the
     # load torque; re-expressed from the reference posture it must match at a deflected posture. The
     # load's lever along its weight is unobservable from one wrench, so its moment is not exact; the
@@ -66,8 +157,6 @@ def test_the_reexpressed_load_torque_matches_the_plant_gravity_at_another_postur
     kin = ArmKinematics(robot)
     model, data = robot.mj_model, mujoco.MjData(robot.mj_model)
     pin_data = robot.pin_model.createData()
-    import pinocchio as pin
-
     k = len(ref.t_s) // 3
     q = ref.q_d[k] + np.linspace(-0.15, 0.15, robot.n_q)
     data.qpos[:] = q
@@ -87,9 +176,9 @@ def test_the_reexpressed_load_torque_matches_the_plant_gravity_at_another_postur
         assert np.linalg.norm(ref.wrench_d[k, i, :3]) == pytest.approx(2.5 * 9.81, rel=0.01)
 
 
-def test_displacement_translation_reproduces_the_quasi_static_tcp_displacement(robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
-    from app.controller import displacement_translation
-
+def test_displacement_translation_reproduces_the_quasi_static_tcp_displacement(
+    robot: Robot, rng: np.random.Generator
+) -> None:
     kin = ArmKinematics(robot)
     K_q = 25.0
     for _ in range(5):

@@ -9,10 +9,11 @@ import sys
 import numpy as np
 import pytest
 
-from app.controller import ControllerConfig
+from app.control import ControllerConfig
 from app.errors import InputError
-from app.experiment import PushProfile, metrics, run_episode
+from app.experiment import metrics, run_episode
 from app.robot import Robot
+from app.sim import PushProfile
 
 DURATION_S = 6.0
 PUSHES = [

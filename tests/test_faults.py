@@ -88,7 +88,7 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
 
 
 def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from app.learning import cmp_filename
+    from app.cmp.store import cmp_filename
 
     data = tmp_path / "data"
     data.mkdir()

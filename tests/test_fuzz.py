@@ -14,7 +14,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 
-from app.learning import cmp_filename
+from app.cmp.store import cmp_filename
 from app.server import STATIC_DIR
 from app.server.api import create_app
 from app.server.runlog import RunStore

@@ -119,3 +119,43 @@ def test_ik_refuses_an_unreachable_target(kin: ArmKinematics, robot: Robot) -> N
         solve_ik_trajectory(kin, robot.q_home, [jump], 0.01, max_corrections=2)
     with pytest.raises(InputError):
         solve_ik_trajectory(kin, robot.q_home, [far], -1.0)
+
+
+def test_the_compiled_small_products_equal_numpys(rng: np.random.Generator) -> None:
+    from app.kinematics import matmul, matTvec, matvec
+
+    for shape in ((3, 3), (6, 6), (12, 12), (6, 7), (12, 14)):
+        A = rng.normal(size=shape)
+        x, y = rng.normal(size=shape[1]), rng.normal(size=shape[0])
+        np.testing.assert_allclose(matvec(A, x), A @ x, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(matTvec(A, y), A.T @ y, rtol=1e-13, atol=1e-13)
+        B = rng.normal(size=(shape[1], 4))
+        np.testing.assert_allclose(matmul(A, B), A @ B, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(matmul(A.T, A), A.T @ A, rtol=1e-13, atol=1e-13)  # a transposed view
+
+
+def test_the_half_way_rotation_is_pinocchios_exp_of_half_the_log(rng: np.random.Generator) -> None:
+    from app.kinematics import absolute_rotation, half_way_rotation
+
+    for angle in (0.0, 1e-9, 0.3, 1.5, 3.0, np.pi - 1e-6):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            R = pin.exp3(angle * axis / np.linalg.norm(axis))
+            np.testing.assert_allclose(half_way_rotation(R), pin.exp3(0.5 * pin.log3(R)), atol=1e-9)
+    R_1, R_2 = pin.exp3(rng.normal(size=3)), pin.exp3(rng.normal(size=3))
+    half = absolute_rotation(R_1, R_2)
+    np.testing.assert_allclose(R_1.T @ half @ R_1.T @ half, R_1.T @ R_2, atol=1e-9)  # (R_1^T R_abs)^2 = R_2^1
+
+
+def test_the_damped_solve_is_exact_when_regular_and_bounded_when_singular(rng: np.random.Generator) -> None:
+    from app.kinematics import damped_pinv_solve
+
+    A, b = rng.normal(size=(6, 6)), rng.normal(size=6)
+    np.testing.assert_allclose(damped_pinv_solve(A, b), np.linalg.solve(A, b), atol=1e-10)
+    np.testing.assert_allclose(damped_pinv_solve(np.zeros((6, 6)), b), 0.0)
+    S = A.copy()
+    S[5] = S[4]  # singular: the damped solve stays finite and bounded by |b| / sigma_min
+    x = damped_pinv_solve(S, b, 0.02)
+    assert np.isfinite(x).all() and np.linalg.norm(x) <= np.linalg.norm(b) / 0.02 + 1e-9
+    W = rng.normal(size=(6, 7))  # wide: the minimum-norm solution
+    np.testing.assert_allclose(damped_pinv_solve(W, b), np.linalg.pinv(W) @ b, atol=1e-10)

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from app.cmp import CMP, CMPGeneralizer
-from app.controller import ControllerConfig
+from app.cmp.store import cmp_filename, data_dir
+from app.control import ControllerConfig, reference_from_cmp
 from app.errors import StorageError
-from app.experiment import reference_from_cmp, run_episode
-from app.learning import LearnConfig, cmp_filename, data_dir, learn_cmp, load_or_learn
+from app.experiment import run_episode
+from app.learning import LearnConfig, learn_cmp, load_or_learn
 from app.robot import Robot, RobotConfig
 from app.trajectory import TaskSpec
 
@@ -70,3 +71,16 @@ def test_a_generalized_cmp_tracks_nearly_as_well_as_a_directly_learned_one() -> 
     abs_d, rel_d = tracking_max_m(robot, direct, "rec")
     abs_p, rel_p = tracking_max_m(robot, predicted, "rec")
     assert abs_p < abs_d + 2e-3 and rel_p < rel_d + 2e-3  # within 2 mm of the directly learned CMP
+
+
+def test_refused_files_are_moved_aside_under_numbered_names_never_overwritten(tmp_path, robot: Robot) -> None:  # type: ignore[no-untyped-def]
+    from app.cmp.store import load_stored
+
+    path = tmp_path / cmp_filename(2.5, False)
+    for i in range(3):
+        path.write_bytes(f"not an archive {i}".encode())
+        assert load_stored(path, robot) is None
+        assert not path.exists()
+    kept = sorted(p.name for p in tmp_path.iterdir())
+    assert kept == [path.name + ".stale", path.name + ".stale.1", path.name + ".stale.2"]
+    assert (tmp_path / (path.name + ".stale")).read_bytes() == b"not an archive 0"

@@ -17,9 +17,8 @@ import numpy as np
 import pytest
 
 from app.cmp import CMP
-from app.controller import Reference
+from app.control import Reference, reference_from_cmp
 from app.errors import InputError
-from app.experiment import reference_from_cmp
 from app.learning import load_or_learn
 from app.loadtest import free_port
 from app.robot import Robot

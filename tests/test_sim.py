@@ -21,7 +21,7 @@ def test_sensor_reads_the_actuator_torque_at_rest(robot: Robot) -> None:
     assert np.abs(meas.qd).max() < 1e-9
 
 
-def test_sensor_equals_the_link_side_generalized_force_in_motion(robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+def test_sensor_equals_the_link_side_generalized_force_in_motion(robot: Robot, rng: np.random.Generator) -> None:
     # Independent: the joint transmits to its link what the motor gives minus rotor inertia and friction.
     plant = Plant(robot)
     d = plant.data
@@ -71,6 +71,44 @@ def test_an_off_tcp_push_applies_its_moment(robot: Robot) -> None:
     expected = np.zeros(m.nv)
     mujoco.mj_applyFT(m, d, force, np.zeros(3), point, body, expected)
     np.testing.assert_allclose(d.qfrc_smooth - base, expected, atol=1e-9)
+
+
+def test_sensor_equals_mujocos_inverse_dynamics_of_the_motion(robot: Robot, rng: np.random.Generator) -> None:
+    # Independent: mj_inverse gives the generalized force the motion needs beyond the passive forces;
+    # the link side of each joint carries that plus its friction, less the rotor's inertia.
+    plant = Plant(robot)
+    m, d = plant.model, plant.data
+    probe = mujoco.MjData(m)
+    dof = robot.dof_ids
+    for _ in range(100):
+        q, qd = d.qpos.copy(), d.qvel.copy()
+        meas = plant.step(d.qfrc_bias[dof] + 8.0 * rng.standard_normal(robot.n_q))
+        probe.qpos[:], probe.qvel[:], probe.qacc[:] = q, qd, d.qacc  # qacc of the step just taken
+        mujoco.mj_inverse(m, probe)
+        link_side = probe.qfrc_inverse[dof] + probe.qfrc_passive[dof] - robot.armature * d.qacc[dof]
+        np.testing.assert_allclose(meas.tau_measured, link_side, atol=1e-7)
+    assert np.abs(meas.qd).max() > 0.02
+
+
+def test_every_joint_has_a_torque_sensor_on_its_axis(robot: Robot, robot_redundant: Robot) -> None:
+    for r in (robot, robot_redundant):
+        m = r.mj_model
+        names = [m.sensor(i).name for i in range(m.nsensor) if m.sensor_type[i] == mujoco.mjtSensor.mjSENS_TORQUE]
+        assert names == list(r.joint_names)
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        for name, joint in zip(names, r.joint_ids, strict=True):
+            site = m.sensor_objid[m.sensor(name).id]
+            np.testing.assert_allclose(d.site_xmat[site].reshape(3, 3)[:, 2], d.xaxis[joint], atol=1e-12)
+            np.testing.assert_allclose(d.site_xpos[site], d.xanchor[joint], atol=1e-12)
+
+
+def test_sensor_bias(robot: Robot) -> None:
+    ideal, biased = Plant(robot), Plant(robot, SensorConfig(bias_nm=0.3))
+    hold = ideal.data.qfrc_bias[robot.dof_ids].copy()
+    np.testing.assert_allclose(biased.step(hold).tau_measured - ideal.step(hold).tau_measured, 0.3, atol=1e-12)
+    with pytest.raises(InputError, match="bias"):
+        SensorConfig(bias_nm=float("inf"))
 
 
 def test_sensor_noise_and_filter(robot: Robot) -> None:

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -552,9 +553,8 @@ class CMP:
                 data = {k: npz[k] for k in (*_ARRAY_KEYS, "metadata")}
         except StorageError:
             raise
-        except Exception as exc:
-            # Any failure to parse the untrusted bytes is corruption (zipfile and np.lib.format raise
-            # BadZipFile, ValueError, EOFError, NotImplementedError, OSError, ...).
+        except (zipfile.BadZipFile, ValueError, EOFError, NotImplementedError, OSError, KeyError) as exc:
+            # a failure to parse the untrusted bytes is corruption (what zipfile and np.lib.format raise)
             raise bad(f"not a readable .npz archive ({type(exc).__name__}: {exc})") from exc
 
         meta_arr = data["metadata"]

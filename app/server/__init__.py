@@ -92,7 +92,8 @@ def run_session(
     """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
     from tqdm import tqdm
 
-    from app.learning import cmp_filename, load_or_learn
+    from app.cmp.store import cmp_filename
+    from app.learning import load_or_learn
     from app.server.remote import SessionProcess
     from app.server.session import LiveSession, SessionAPI
 
@@ -146,7 +147,7 @@ def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bo
         data: the data folder (None: $BIMANUAL_CMP_DATA or ./data).
         redundant: 7-joint arms (E1 unlocked) with the null-space posture task.
     """
-    from app.learning import data_dir
+    from app.cmp.store import data_dir
 
     try:
         folder = data_dir(data)

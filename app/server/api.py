@@ -32,9 +32,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
 from app.cmp import CMP
-from app.controller import VARIANTS, Gains, Switches
+from app.control import VARIANTS, Gains, Switches
 from app.errors import BimanualCmpError, InputError, ModelMismatchError, StorageError, UnknownNameError
-from app.experiment import PushProfile
 from app.robot import ARMS
 from app.server.runlog import RUN_ID_PATTERN, check_run_id
 from app.server.session import (
@@ -52,6 +51,7 @@ from app.server.session import (
     StopRecording,
 )
 from app.server.state import ServerState
+from app.sim import PushProfile
 
 #: Largest request body accepted, for every request [bytes].
 MAX_BODY_BYTES = 16 * 1024

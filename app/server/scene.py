@@ -40,7 +40,7 @@ import viser
 import viser.transforms as vtf
 from viser import uplot
 
-from app.controller import Gains, Switches
+from app.control import Gains, Switches
 from app.errors import InputError
 from app.robot import ARMS, Arm, check_arm
 from app.server.session import (

@@ -19,21 +19,21 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 
 from app.cmp import CMP
-from app.controller import (
+from app.control import (
     Controller,
     ControllerConfig,
     Gains,
     Reference,
     Switches,
     VftTranslation,
+    reference_from_cmp,
     safety_torque,
 )
 from app.errors import DivergenceError, InputError
-from app.experiment import PushProfile, reference_from_cmp
 from app.kinematics import absolute_position, absolute_rotation
 from app.robot import ARMS, Robot, check_arm
 from app.server.runlog import RunRecorder, RunStore
-from app.sim import MAX_PUSH_N, Plant, SensorConfig
+from app.sim import MAX_PUSH_N, Plant, PushProfile, SensorConfig
 
 #: Handle forces are clamped to this magnitude [N] before they reach the plant.
 MAX_HANDLE_FORCE_N = 60.0

@@ -1,0 +1,118 @@
+"""The controller: pinocchio's rigid-body quantities each tick, fed to the compiled law (app.control.laws).
+
+The controller sees only what a real robot's controller sees: time, q, qd and measured torques.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from app.control.config import ACCEL_CUTOFF_HZ, VFT_TRANSLATIONS, ControllerConfig
+from app.control.laws import ControlTerms, LawParams, TermsTable, TickContext, control_tick, saturate
+from app.control.reference import Reference
+from app.errors import InputError
+from app.kinematics import SIGMA_MIN, ArmKinematics
+from app.robot import ARMS, Robot
+
+
+class Controller:
+    """Holds the pinocchio workspace, the reference and the law's parameters; ``step`` is one tick.
+
+    Each tick it asks pinocchio for M(q) with the joint placements and Jacobians (crba in the WORLD
+    convention computes all three), the nonlinear effects and the TCP frames, and hands them to
+    ``laws.control_tick``.
+    """
+
+    def __init__(self, robot: Robot, reference: Reference, config: ControllerConfig | None = None) -> None:
+        self.robot = robot
+        self.kin = ArmKinematics(robot)
+        self.reference = reference
+        self.config = config or ControllerConfig()
+        self._model, self._data = self.kin.model, self.kin.data
+        self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
+        M = pin.crba(robot.pin_model, robot.pin_model.createData(), robot.q_home)
+        self._M_home_diag = np.diag(M).copy()
+        self.dt_s = reference.dt_s
+        self._accel_state = np.zeros(1 + 2 * robot.n_q)
+        self._own = TermsTable.zeros(1, robot.n_q)
+        self._own_rows = {s: self._own.row(0)._replace(saturated=s) for s in (False, True)}
+        self._table = self._own
+        self._params = self._law_params(self.config)
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+
+    def _law_params(self, config: ControllerConfig) -> LawParams:
+        g, robot, sw = config.gains, self.robot, config.switches
+        return LawParams(
+            robot.n_arm,
+            float(g.K_q_nm_per_rad),
+            2.0 * g.damping_ratio * np.sqrt(g.K_q_nm_per_rad * self._M_home_diag),
+            g.K_task(),
+            g.D_task(),
+            bool(sw.tau_rec),
+            bool(sw.tau_biman),
+            bool(sw.tau_vft),
+            config.expected_torque == "posture",
+            VFT_TRANSLATIONS.index(config.vft_translation),
+            robot.config.redundant,
+            float(config.K_s1),
+            robot.damping.astype(float),
+            robot.armature.astype(float),
+            robot.tau_max_nm.astype(float),
+            float(1.0 - np.exp(-2.0 * np.pi * ACCEL_CUTOFF_HZ * self.dt_s)),
+            float(self.dt_s),
+            SIGMA_MIN,
+        )
+
+    def set_config(self, config: ControllerConfig) -> None:
+        """Switch gains, switches or options; takes effect on the next tick."""
+        self._params = self._law_params(config)
+        self.config = config
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._table)
+
+    def reset(self) -> None:
+        """Forget the acceleration filter's state (call when the plant is reset)."""
+        self._accel_state[:] = 0.0
+
+    def step(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray) -> ControlTerms:
+        """One control tick: measured state in, every torque term out (limits applied to tau_u).
+
+        The terms are views into the controller's own one-row table: the next ``step`` overwrites
+        them (copy what must outlive it, or give ``step_into`` a table of your own).
+        """
+        saturated = self.step_into(self._own, 0, t_s, q, qd, tau_measured)
+        return self._own_rows[saturated]
+
+    def _use_table(self, table: TermsTable) -> None:
+        self._table = table
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, table)
+
+    def step_into(
+        self, table: TermsTable, row: int, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray
+    ) -> bool:
+        """One tick with its terms written into ``table`` at ``row``; returns whether tau_u was clamped.
+
+        Raises:
+            InputError: q, qd or tau_measured is not a float array of shape (n_q,).
+        """
+        n = (self.robot.n_q,)
+        if q.shape != n or qd.shape != n or tau_measured.shape != n:
+            raise InputError(f"q, qd and tau_measured must have the shape {n}")
+        if table is not self._table:
+            self._use_table(table)
+        model, data = self._model, self._data
+        M = pin.crba(model, data, q, pin.Convention.WORLD)
+        nle = pin.nonLinearEffects(model, data, q, qd)
+        f_1, f_2 = self._frames
+        T_1 = pin.updateFramePlacement(model, data, f_1).homogeneous
+        T_2 = pin.updateFramePlacement(model, data, f_2).homogeneous
+        J_1 = pin.getFrameJacobian(model, data, f_1, pin.LOCAL_WORLD_ALIGNED)
+        J_2 = pin.getFrameJacobian(model, data, f_2, pin.LOCAL_WORLD_ALIGNED)
+        return bool(control_tick(self._ctx, row, t_s, q, qd, tau_measured, T_1, T_2, J_1, J_2, M, nle))
+
+
+def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:
+    """The safe stop: gravity of the robot, the learned load torque held, and strong joint damping [Nm]."""
+    g = pin.computeGeneralizedGravity(robot.pin_model, pin_data, q)
+    tau, _ = saturate(g + tau_rec - 20.0 * qd, robot.tau_max_nm)
+    return tau

@@ -1,0 +1,359 @@
+"""The bimanual CMP control law as pure, compiled functions (paper eqs. kuka_ctrl2, torque_ctrler,
+virtual_work_inverse, vft_final, torque_ctrler2, final_ctrl).
+
+Per arm i, with ``f_dyn`` the robot's own dynamics (pinocchio, no load):
+
+    tau_u   = K_q (q_d - q) + D_q (qd_d - qd) + f_dyn(q, qd, qdd_d) + tau_ff
+    tau_ff  = tau_rec + tau_biman + tau_vft
+
+* ``tau_rec``: the CMP's learned task torque at the current time (phase).
+* ``tau_biman = J^T (K_task e + D_task e_dot)``, the symmetric controller on the 12-D task.
+* ``tau_vft = [J_1^T f_2; J_2^T f_1]`` with ``f_i = (J_i^+)^T dtau_i`` the estimated external wrench on
+  arm i and ``dtau_i = tau_expected,i - tau_measured,i``.
+
+Sign of tau_vft: our torque sensors read the torque a joint transmits to its link, so a force ``F``
+pushing arm i gives ``dtau_i = J_i^T F`` and ``f_i`` is that push in the world. Adding ``J_2^T f_1`` to
+arm 2 pushes it the *same* way arm 1 is pushed, which is what the paper's ``- tau_vft`` does with its
+sensor's opposite sign. So here the term is added; the variants keep the paper's names.
+
+Every function is compiled with numba and callable from Python. ``control_tick`` composes them for
+one tick from what pinocchio computed (TCP placements, frame Jacobians, M(q) and the nonlinear
+effects) and writes every term into one row of a ``TermsTable``. Nothing here re-derives a rigid-body
+quantity: RNEA is linear in the acceleration, so ``M qdd + nle`` is pinocchio's rnea at any qdd.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+from numba import njit, types
+from numba.experimental import structref
+
+from app.control.config import VFT_TRANSLATIONS
+from app.kinematics import (
+    TaskTarget,
+    TcpState,
+    cross3,
+    damped_pinv_solve,
+    matTvec,
+    matvec,
+    task_error,
+    task_jacobian,
+    task_pose,
+)
+
+if TYPE_CHECKING:
+    from app.control.reference import Reference
+
+#: The translations' codes inside the compiled tick (their index in VFT_TRANSLATIONS).
+FORCE = VFT_TRANSLATIONS.index("force")
+DISPLACEMENT = VFT_TRANSLATIONS.index("displacement")
+#: Bounds of the posture-compensated translation (see displacement_translation).
+DISPLACEMENT_SIGMA_MIN_M = 0.1
+DISPLACEMENT_GAIN_MAX = 2.0
+
+
+class LawParams(NamedTuple):
+    """The controller's configuration as the compiled tick reads it (built by Controller.set_config).
+
+    K_q [Nm/rad]; D_q, damping [Nm s/rad], armature [kg m^2], tau_max [Nm] (n_q,); K_task, D_task (12,);
+    translation: index into VFT_TRANSLATIONS; accel_alpha: the acceleration filter's step gain [-];
+    dt_s: the control period [s].
+    """
+
+    n_arm: int
+    K_q: float
+    D_q: np.ndarray
+    K_task: np.ndarray
+    D_task: np.ndarray
+    tau_rec_on: bool
+    tau_biman_on: bool
+    tau_vft_on: bool
+    expected_posture: bool
+    translation: int
+    redundant: bool
+    K_s1: float
+    damping: np.ndarray
+    armature: np.ndarray
+    tau_max: np.ndarray
+    accel_alpha: float
+    dt_s: float
+    sigma_min: float
+
+
+class ControlTerms(NamedTuple):
+    """Everything one tick computed, each (n_q,) unless noted, for the plant, the UI and the logs."""
+
+    tau_u: np.ndarray
+    tau_impedance: np.ndarray
+    f_dyn: np.ndarray
+    tau_rec: np.ndarray
+    tau_biman: np.ndarray
+    tau_vft: np.ndarray
+    tau_ff: np.ndarray
+    tau_expected: np.ndarray
+    dtau: np.ndarray
+    wrench_est: np.ndarray  # (2, 6) estimated external wrench per arm [N, Nm], world frame
+    e_task: np.ndarray  # (12,) task error [m, rad]
+    q_d: np.ndarray
+    saturated: bool
+
+
+class TermsTable(NamedTuple):
+    """ControlTerms of many ticks: each field with a leading axis of rows (N, ...)."""
+
+    tau_u: np.ndarray
+    tau_impedance: np.ndarray
+    f_dyn: np.ndarray
+    tau_rec: np.ndarray
+    tau_biman: np.ndarray
+    tau_vft: np.ndarray
+    tau_ff: np.ndarray
+    tau_expected: np.ndarray
+    dtau: np.ndarray
+    wrench_est: np.ndarray  # (N, 2, 6)
+    e_task: np.ndarray  # (N, 12)
+    q_d: np.ndarray
+    saturated: np.ndarray  # (N,) bool
+
+    @staticmethod
+    def zeros(n_rows: int, n_q: int) -> TermsTable:
+        def joint() -> np.ndarray:
+            return np.zeros((n_rows, n_q))
+
+        return TermsTable(
+            joint(), joint(), joint(), joint(), joint(), joint(), joint(), joint(), joint(),
+            np.zeros((n_rows, 2, 6)), np.zeros((n_rows, 12)), joint(), np.zeros(n_rows, bool),
+        )  # fmt: skip
+
+    def row(self, k: int) -> ControlTerms:
+        """Row k as ControlTerms (views into the table)."""
+        return ControlTerms._make([*(a[k] for a in self[:-1]), bool(self.saturated[k])])
+
+
+@njit(cache=True)
+def joint_impedance(
+    K_q: float, D_q: np.ndarray, q_d: np.ndarray, q: np.ndarray, qd_d: np.ndarray, qd: np.ndarray
+) -> np.ndarray:
+    """Eq. kuka_ctrl (without f_dyn): K_q (q_d - q) + D_q (qd_d - qd) [Nm]."""
+    return K_q * (q_d - q) + D_q * (qd_d - qd)
+
+
+@njit(cache=True)
+def rigid_body_torque(M: np.ndarray, nle: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """The robot's inverse dynamics M(q) qdd + nle(q, qd) [Nm]: rnea, which is linear in qdd."""
+    return matvec(M, qdd) + nle
+
+
+@njit(cache=True)
+def symmetric_task_torque(
+    J: np.ndarray, K_task: np.ndarray, e: np.ndarray, D_task: np.ndarray, e_dot: np.ndarray
+) -> np.ndarray:
+    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q)."""
+    return matTvec(J, K_task * e + D_task * e_dot)
+
+
+@njit(cache=True)
+def external_wrench(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) -> np.ndarray:
+    """Eq. virtual_work_inverse: f_e = (J_i^+)^T dtau_i, the wrench [N, Nm] at arm i's TCP, world frame."""
+    return damped_pinv_solve(J_i.T, dtau_i, sigma_min)
+
+
+@njit(cache=True)
+def virtual_force_translation(J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray, f_2: np.ndarray) -> np.ndarray:
+    """Eq. vft_final with our sensor sign: [J_1^T f_2; J_2^T f_1] [Nm]."""
+    return np.concatenate((matTvec(J_1, f_2), matTvec(J_2, f_1)))
+
+
+@njit(cache=True)
+def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.ndarray) -> np.ndarray:
+    """The posture-compensated translation: the torque that displaces the other TCP as this one was.
+
+    Under a joint stiffness K_q the estimated force f (3,) on one arm displaces its TCP quasi-statically
+    by dx = J_p K_q^-1 J_p^T f (J_p the position rows); the other arm reaches the same dx with the
+    smallest joint deflection dq = J_p,to^+ dx, which takes K_q dq. With one K_q for every joint the
+    stiffness cancels: tau = J_p,to^+ J_p,from J_p,from^T f [Nm]. Only the force is translated: the
+    moment estimate would enter with the rotational rows' gain (several times one) and, in a probe,
+    made the two-arm loop unstable. Two bounds keep the loop gain finite where the other arm is stiff or
+    near a singularity (a 128-push grid diverged in 4 pushes of 25 N without them): the pseudo-inverse
+    is damped below DISPLACEMENT_SIGMA_MIN_M, and the torque is at most DISPLACEMENT_GAIN_MAX times the
+    paper's force-copy torque J_p,to^T f in norm.
+    """
+    J_p_from = np.ascontiguousarray(J_from[:3])
+    J_p_to = np.ascontiguousarray(J_to[:3])
+    tau = damped_pinv_solve(J_p_to, matvec(J_p_from, matTvec(J_p_from, f_from)), DISPLACEMENT_SIGMA_MIN_M)
+    cap = DISPLACEMENT_GAIN_MAX * np.linalg.norm(matTvec(J_p_to, f_from))
+    norm = np.linalg.norm(tau)
+    return tau * (cap / norm) if norm > cap else tau
+
+
+@njit(cache=True)
+def nullspace_posture_torque(
+    J: np.ndarray, K_s1: float, K_q: float, q_demo: np.ndarray, q: np.ndarray, sigma_min: float
+) -> np.ndarray:
+    """Eq. torque_ctrler2's second term: (I - (J^+)^T J^T) K_s1 K_q (q_demo - q) [Nm], J (12, n_q)."""
+    tau0 = K_s1 * K_q * (q_demo - q)
+    return tau0 - matTvec(J, damped_pinv_solve(J.T, tau0, sigma_min))
+
+
+@njit(cache=True)
+def load_lever(F: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """The lever r (perpendicular to F) with m = r x F: r = F x m / |F|^2 [m]; 0 for a negligible F."""
+    f2 = F @ F
+    return np.zeros(3) if f2 < 1e-6 else cross3(F, m) / f2
+
+
+@njit(cache=True)
+def expected_load_torque(
+    J_actual: np.ndarray, R_actual: np.ndarray, wrench_d: np.ndarray, r_flange: np.ndarray
+) -> np.ndarray:
+    """The learned load torque re-expressed at the actual posture [Nm].
+
+    The load's gravity is a constant world force F; its moment about the TCP is (R r) x F with r the
+    load's lever in the flange frame. ``wrench_d = [F; m]`` and ``r_flange`` are recovered once from
+    tau_rec at the desired posture (app.control.reference); here they are mapped with J(q)^T.
+    """
+    F = np.ascontiguousarray(wrench_d[:3])
+    w = np.empty(6)
+    w[:3] = F
+    w[3:] = cross3(matvec(R_actual, r_flange), F)
+    return matTvec(J_actual, w)
+
+
+@njit(cache=True)
+def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Clamp to the torque limits; also say whether any joint was clamped."""
+    clamped = np.minimum(np.maximum(tau, -tau_max), tau_max)
+    return clamped, bool((clamped != tau).any())
+
+
+@njit(cache=True)
+def filtered_acceleration(state: np.ndarray, qd: np.ndarray, alpha: float, dt_s: float) -> np.ndarray:
+    """A first-order low-passed finite difference of qd [rad/s^2], updating its state in place.
+
+    state (1 + 2 n_q,): [has a previous sample, qd of that sample (n_q), the estimate (n_q)].
+    """
+    n = qd.shape[0]
+    qd_prev, qdd = state[1 : 1 + n], state[1 + n :]
+    if state[0] != 0.0:
+        qdd += alpha * ((qd - qd_prev) / dt_s - qdd)
+    qd_prev[:] = qd
+    state[0] = 1.0
+    return qdd.copy()
+
+
+@structref.register
+class TickContextType(types.StructRef):
+    """numba's type of TickContext."""
+
+    def preprocess_fields(self, fields: tuple[tuple[str, types.Type], ...]) -> tuple[tuple[str, types.Type], ...]:
+        return tuple((name, types.unliteral(t)) for name, t in fields)
+
+
+class TickContext(structref.StructRefProxy):
+    """What the tick reads besides the measurement, handed to compiled code as one object (so calling
+    the tick costs one argument, not the dozens of arrays inside it).
+
+    Fields: ref (the tabulated Reference), par (LawParams), accel_state (see filtered_acceleration),
+    out (the TermsTable the tick writes into).
+    """
+
+    def __new__(cls, ref: Reference, par: LawParams, accel_state: np.ndarray, out: TermsTable) -> TickContext:
+        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, out)  # type: ignore[no-any-return]
+
+
+structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "out"])
+
+
+@njit(cache=True)
+def control_tick(
+    ctx: TickContext,
+    row: int,
+    t_s: float,
+    q: np.ndarray,
+    qd: np.ndarray,
+    tau_measured: np.ndarray,
+    T_1: np.ndarray,
+    T_2: np.ndarray,
+    J_1_full: np.ndarray,
+    J_2_full: np.ndarray,
+    M: np.ndarray,
+    nle: np.ndarray,
+) -> bool:
+    """One control tick: every term of eq. final_ctrl written into row ``row`` of ``ctx.out``.
+
+    Args:
+        ctx: the reference, the configuration, the acceleration filter's state and the output table.
+        row: the row of ctx.out to write.
+        t_s: time along the reference [s] (the reference holds its last row after the end).
+        q, qd, tau_measured: the measured state and link-side joint torques (n_q,).
+        T_1, T_2: the TCPs' placements in the world (4, 4); J_1_full, J_2_full: their world-aligned
+            frame Jacobians (6, n_q); M (n_q, n_q), nle (n_q,): pinocchio's crba and nonLinearEffects.
+
+    Returns:
+        Whether the torque limits clamped tau_u.
+    """
+    ref, par, accel_state, out = ctx.ref, ctx.par, ctx.accel_state, ctx.out  # type: ignore[attr-defined]
+    n = par.n_arm
+    k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
+    J_1 = np.ascontiguousarray(J_1_full[:, :n])
+    J_2 = np.ascontiguousarray(J_2_full[:, n:])
+    tcp_1 = TcpState(np.ascontiguousarray(T_1[:3, 3]), np.ascontiguousarray(T_1[:3, :3]), J_1)
+    tcp_2 = TcpState(np.ascontiguousarray(T_2[:3, 3]), np.ascontiguousarray(T_2[:3, :3]), J_2)
+    pose = task_pose(tcp_1, tcp_2)
+    J = task_jacobian(J_1, J_2)
+    q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
+    qdd_est = filtered_acceleration(accel_state, qd, par.accel_alpha, par.dt_s)
+
+    f_dyn = rigid_body_torque(M, nle, qdd_d) + par.damping * qd
+    tau_imp = joint_impedance(par.K_q, par.D_q, q_d, q, qd_d, qd)
+    tau_rec = ref.tau_rec[k].copy() if par.tau_rec_on else np.zeros(2 * n)
+
+    zero = np.zeros(3)
+    target = TaskTarget(ref.p_absd[k], ref.R_absd[k], ref.p_reld_abs[k], ref.R_reld[k], ref.v_d[k, :6], zero, zero)
+    e = task_error(pose, target)
+    if par.tau_biman_on:
+        tau_biman = symmetric_task_torque(J, par.K_task, e, par.D_task, ref.v_d[k] - matvec(J, qd))
+        if par.redundant:
+            tau_biman += nullspace_posture_torque(J, par.K_s1, par.K_q, q_d, q, par.sigma_min)
+    else:
+        tau_biman = np.zeros(2 * n)
+
+    # expected link-side torque: the robot's rigid-body dynamics without its rotor inertia, at the
+    # measured motion (acceleration from filtered differences of qd), plus the load
+    tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
+    if par.expected_posture:
+        tau_expected[:n] += expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0])
+        tau_expected[n:] += expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1])
+    else:
+        tau_expected += ref.tau_rec[k]
+    dtau = tau_expected - tau_measured
+    f_1 = external_wrench(J_1, np.ascontiguousarray(dtau[:n]), par.sigma_min)
+    f_2 = external_wrench(J_2, np.ascontiguousarray(dtau[n:]), par.sigma_min)
+    if not par.tau_vft_on:
+        tau_vft = np.zeros(2 * n)
+    elif par.translation == FORCE:
+        tau_vft = virtual_force_translation(J_1, J_2, f_1, f_2)
+    else:
+        tau_vft = np.concatenate(
+            (displacement_translation(J_2, J_1, f_2[:3]), displacement_translation(J_1, J_2, f_1[:3]))
+        )
+
+    tau_ff = tau_rec + tau_biman + tau_vft
+    tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, par.tau_max)
+    out.tau_u[row] = tau_u
+    out.tau_impedance[row] = tau_imp
+    out.f_dyn[row] = f_dyn
+    out.tau_rec[row] = tau_rec
+    out.tau_biman[row] = tau_biman
+    out.tau_vft[row] = tau_vft
+    out.tau_ff[row] = tau_ff
+    out.tau_expected[row] = tau_expected
+    out.dtau[row] = dtau
+    out.wrench_est[row, 0] = f_1
+    out.wrench_est[row, 1] = f_2
+    out.e_task[row] = e
+    out.q_d[row] = q_d
+    out.saturated[row] = saturated
+    return saturated
