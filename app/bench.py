@@ -2,69 +2,74 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from app.control import ControllerConfig, reference_from_cmp
+from app.control import Controller, ControllerConfig, TermsTable, reference_from_cmp
 from app.experiment import run_episode
 from app.learning import load_or_learn
 from app.sim import Plant, PushProfile
 
+#: Each timing is the median of this many runs, the bare step and the tick alternating in one process.
+RUNS = 5
+
 
 def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
-    """Time ``ticks`` bare mj_step calls and ``ticks`` full ticks (controller + sensing + step).
+    """Time ``ticks`` bare mj_step calls and ``ticks`` full ticks (controller + sensing + step), RUNS times.
 
     Returns:
-        mj_step_us, tick_us, ratio, realtime_factor (of a pushed offline episode of the entire
-        controller, with its per-tick recording), warmup_s (building the controller and its first
-        ticks, where the compiled kernels load or compile), and the sizes timed.
+        mj_step_us, tick_us (medians), their ratio, realtime_factor (of a pushed offline episode of the
+        entire controller, with its per-tick recording), warmup_s (building the controller and its
+        first ticks, where the compiled law loads from its cache or compiles), and the sizes timed.
     """
     robot, cmp, _ = load_or_learn(folder=folder)
     reference = reference_from_cmp(robot, cmp)
-    from app.control import Controller
-
     plant = Plant(robot)
-    meas = plant.reset(reference.q_d[0])
-    model, data = plant.model, plant.data
-    data.ctrl[:] = data.qfrc_bias[robot.dof_ids]
-    n = ticks
-    # the bare physics step, same model and state family
-    t0 = time.perf_counter()
-    for _ in range(n):
-        mujoco.mj_step(model, data)
-    mj_step_us = (time.perf_counter() - t0) / n * 1e6
-
-    # a few ticks first: the compiled law (app.control.laws) loads from its cache, or compiles, on the
-    # first call; that one-off cost is reported apart from the per-tick time
     t0 = time.perf_counter()
     controller = Controller(robot, reference, ControllerConfig())
+    table = TermsTable.zeros(1, robot.n_q)
     meas = plant.reset(reference.q_d[0])
     for _ in range(3):
-        meas = plant.step(controller.step(meas.t_s, meas.q, meas.qd, meas.tau_measured).tau_u)
+        controller.step_into(table, 0, meas.t_s, meas.q, meas.qd, meas.tau_measured)
+        meas = plant.step(table.tau_u[0])
     warmup_s = time.perf_counter() - t0
-    controller.reset()
-    meas = plant.reset(reference.q_d[0])
-    t0 = time.perf_counter()
-    for _ in range(n):
-        c = controller.step(meas.t_s, meas.q, meas.qd, meas.tau_measured)
-        meas = plant.step(c.tau_u)
-    tick_us = (time.perf_counter() - t0) / n * 1e6
 
-    duration = min(reference.duration_s, max(2.0, n * plant.dt_s))
+    model, data = plant.model, plant.data
+    bare_us, tick_us = [], []
+    for _ in range(RUNS):
+        # the bare physics step, same model and state family (the arms held at the reference's start)
+        plant.reset(reference.q_d[0])
+        data.ctrl[:] = data.qfrc_bias[robot.dof_ids]
+        t0 = time.perf_counter()
+        for _ in range(ticks):
+            mujoco.mj_step(model, data)
+        bare_us.append((time.perf_counter() - t0) / ticks * 1e6)
+        controller.reset()
+        meas = plant.reset(reference.q_d[0])
+        t0 = time.perf_counter()
+        for _ in range(ticks):
+            controller.step_into(table, 0, meas.t_s, meas.q, meas.qd, meas.tau_measured)
+            meas = plant.step(table.tau_u[0])
+        tick_us.append((time.perf_counter() - t0) / ticks * 1e6)
+    mj_step_us, tick = statistics.median(bare_us), statistics.median(tick_us)
+
+    duration = min(reference.duration_s, max(2.0, ticks * plant.dt_s))
     episode = run_episode(
         robot, reference, ControllerConfig(), "entire", PushProfile(start_s=0.5, duration_s=1.0), duration_s=duration
     )
     sim_s = float(len(episode.t_s)) * plant.dt_s
     return {
         "mj_step_us": mj_step_us,
-        "tick_us": tick_us,
-        "ratio": tick_us / mj_step_us,
+        "tick_us": tick,
+        "ratio": tick / mj_step_us,
         "realtime_factor": sim_s / episode.wall_s,
         "warmup_s": warmup_s,
-        "ticks": n,
+        "runs": RUNS,
+        "ticks": ticks,
         "n_q": robot.n_q,
         "numpy": np.__version__,
         "mujoco": mujoco.__version__,

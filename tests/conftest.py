@@ -5,8 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from app.cmp import CMP
+from app.control import Reference, reference_from_cmp
 from app.kinematics import ArmKinematics
+from app.learning import LearnConfig, StiffRun, learn_cmp
 from app.robot import Robot, RobotConfig
+from app.trajectory import TaskSpec
 
 
 @pytest.fixture(scope="session")
@@ -38,17 +42,11 @@ SHORT_TASK_S = 8.0
 
 
 @pytest.fixture(scope="session")
-def short_cmp(robot: Robot):  # type: ignore[no-untyped-def]
+def short_cmp(robot: Robot) -> tuple[CMP, StiffRun]:
     """A CMP learned on the real plant for an 8 s version of the task (the pipeline as in the paper)."""
-    from app.learning import LearnConfig, learn_cmp
-    from app.trajectory import TaskSpec
-
-    cmp, run = learn_cmp(robot, LearnConfig(task=TaskSpec(duration_s=SHORT_TASK_S)))
-    return cmp, run
+    return learn_cmp(robot, LearnConfig(task=TaskSpec(duration_s=SHORT_TASK_S)))
 
 
 @pytest.fixture(scope="session")
-def short_reference(robot: Robot, short_cmp):  # type: ignore[no-untyped-def]
-    from app.control import reference_from_cmp
-
+def short_reference(robot: Robot, short_cmp: tuple[CMP, StiffRun]) -> Reference:
     return reference_from_cmp(robot, short_cmp[0])
