@@ -17,9 +17,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.controller import VFT_TRANSLATIONS, ControllerConfig
-from app.experiment import Episode, PushProfile, metrics, reference_from_cmp, run_episode
+from app.control import VFT_TRANSLATIONS, ControllerConfig, reference_from_cmp
+from app.experiment import Episode, metrics, run_episode
 from app.learning import load_or_learn
+from app.sim import PushProfile
 from app.sweep.spec import load_spec
 
 #: The grid's cases: the built-in sweep spec app/specs/table_grid.toml (``python -m app sweep builtin:table_grid``).

@@ -17,10 +17,13 @@ import pytest
 
 import app
 from app.cli import main
-from app.controller import ControllerConfig, Gains
+from app.cmp import CMP
+from app.control import ControllerConfig, Gains, Reference
 from app.errors import StorageError
-from app.experiment import PushProfile, metrics, run_episode
+from app.experiment import metrics, run_episode
+from app.learning import StiffRun
 from app.robot import Robot
+from app.sim import PushProfile
 from app.sweep._core import cmp_filename
 from app.sweep.runner import TIMING_COLUMNS
 from app.sweep.spec import SpecError, builtin_specs, load_spec, parse_spec
@@ -57,7 +60,7 @@ CONTRACT_KEYS = {"cases", "done", "failed", "wall_s", "results", "engine", "work
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory: pytest.TempPathFactory, short_cmp) -> Path:  # type: ignore[no-untyped-def]
+def data(tmp_path_factory: pytest.TempPathFactory, short_cmp: tuple[CMP, StiffRun]) -> Path:
     """A data folder holding the short (8 s) task's CMP for the default load, as load_or_learn stores it."""
     folder = tmp_path_factory.mktemp("data")
     short_cmp[0].save(folder / cmp_filename(2.5, False))
@@ -93,7 +96,9 @@ def same_value(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
-def test_local_and_dask_engines_give_identical_rows(tmp_path: Path, data: Path, robot: Robot, short_reference) -> None:  # type: ignore[no-untyped-def]
+def test_local_and_dask_engines_give_identical_rows(
+    tmp_path: Path, data: Path, robot: Robot, short_reference: Reference
+) -> None:
     spec = write_spec(tmp_path, SMALL_SPEC)
     expected_ids = [c.case_id for c in load_spec(spec).cases()]
     runs = {}

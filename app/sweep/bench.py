@@ -13,7 +13,7 @@ from typing import Any
 
 from app.errors import InputError
 from app.sweep.engines import ENGINES, CaseFunction, make_engine, run_cases
-from app.sweep.run import learn_missing
+from app.sweep.run import prepare_tasks
 from app.sweep.spec import Case, load_spec
 
 BENCH_SPEC = "builtin:table_grid"
@@ -55,7 +55,7 @@ def run_sweep_bench(cases: int = 64, data: str | None = None, engines: tuple[str
     step = len(all_cases) // cases
     timed = all_cases[::step][:cases]
     spare = [c for c in all_cases if c not in timed]
-    learn_missing(sorted({(c.params["load"], c.params["redundant"]) for c in timed}), data, progress=False)
+    prepare_tasks(sorted({(c.params["load"], c.params["redundant"]) for c in timed}), data, progress=False)
     out: dict[str, Any] = {"spec": BENCH_SPEC, "cases": cases}
     best = (0.0, 0.0)
     for engine in engines:

@@ -12,9 +12,8 @@ from typing import Any
 from tqdm import tqdm
 
 from app.errors import InputError, UnknownNameError
-from app.sweep._core import load_or_learn
 from app.sweep.engines import ENGINES, import_distributed, make_engine, run_cases
-from app.sweep.runner import check_push_start
+from app.sweep.runner import CaseRunner, check_push_start
 from app.sweep.spec import Spec
 from app.sweep.store import ResultStore
 from app.sweep.summary import write_summary
@@ -26,8 +25,10 @@ def default_workers() -> int:
     return os.cpu_count() or 1
 
 
-def learn_missing(tasks: list[tuple[float, bool]], data: str | None, progress: bool) -> dict[tuple[float, bool], float]:
-    """Load (or learn, here and once) the CMP of each (load, redundant); returns each task's length [s]."""
+def prepare_tasks(tasks: list[tuple[float, bool]], data: str | None, progress: bool) -> dict[tuple[float, bool], float]:
+    """Load (or learn, here and once) the CMP of each (load, redundant), and warm the compiled kernels
+    here, so that the workers find both on disk; returns each task's length [s]."""
+    runner = CaseRunner(data)
     out = {}
     for load_kg, redundant in tasks:
         with tqdm(total=100, desc=f"CMP for {load_kg:g} kg", unit="%", disable=not progress, leave=False) as bar:
@@ -36,8 +37,7 @@ def learn_missing(tasks: list[tuple[float, bool]], data: str | None, progress: b
                 bar.n = int(100 * k / max(n, 1))
                 bar.refresh()
 
-            _, cmp, _ = load_or_learn(load_kg, redundant, folder=data, progress=step)
-        out[(load_kg, redundant)] = float(cmp.duration_s)
+            out[(load_kg, redundant)] = runner.task(load_kg, redundant, step).duration_s
     return out
 
 
@@ -81,7 +81,7 @@ def run_sweep(
             logger.info("%s: %d of %d cases already done", out, len(cases) - len(todo), len(cases))
         if todo:
             tasks = sorted({(c.params["load"], c.params["redundant"]) for c in todo})
-            task_s = learn_missing(tasks, data, progress)
+            task_s = prepare_tasks(tasks, data, progress)
             for case in todo:
                 check_push_start(case.params, task_s[(case.params["load"], case.params["redundant"])])
             with (

@@ -14,6 +14,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from app.errors import BimanualCmpError, InputError
@@ -64,11 +65,15 @@ class CaseRunner:
         self._tasks: dict[tuple[float, bool], Task] = {}
         self._free: OrderedDict[tuple[Any, ...], Episode] = OrderedDict()
 
-    def task(self, load_kg: float, redundant: bool) -> Task:
-        """The robot and reference of one load, loaded (or learned) on first use; warms the kernels once."""
+    def task(self, load_kg: float, redundant: bool, progress: Callable[[int, int], None] | None = None) -> Task:
+        """The robot and reference of one load, loaded (or learned, with ``progress``) on first use.
+
+        The first task also warms the compiled kernels (they load from numba's cache, or compile and
+        fill it), so no case pays for that.
+        """
         key = (load_kg, redundant)
         if key not in self._tasks:
-            robot, cmp, path = load_or_learn(load_kg, redundant, folder=self.data)
+            robot, cmp, path = load_or_learn(load_kg, redundant, folder=self.data, progress=progress)
             reference = reference_from_cmp(robot, cmp)
             if not self._tasks:
                 run_episode(robot, reference, ControllerConfig(), "entire", None, duration_s=WARMUP_S)
