@@ -335,6 +335,7 @@ def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.scheduler is not None and args.workers is not None:
         parser.error("--workers sizes a LocalCluster; the cluster at --scheduler has its own workers")
     spec = load_spec(args.spec)
+    writable_folder(args.out, "--out", parser)
     try:
         result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)
     except KeyboardInterrupt:

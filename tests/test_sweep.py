@@ -202,6 +202,7 @@ BAD_SPECS = [
     ("push_peak = [10, 10.0]", "push_peak"),
     ("push_peak = [true]", "push_peak"),
     ("redundant = [1]", "redundant"),
+    ("push_start = [1, 25]", "push_start: 25 s is after the end of the task"),
 ]
 
 
@@ -243,6 +244,10 @@ def test_bad_command_lines_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert "cannot read spec" in capsys.readouterr().err
     assert main(["sweep", "builtin:nothing", "--out", str(tmp_path)]) == 2
     assert "table_grid" in capsys.readouterr().err  # the message lists the built-in specs
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "builtin:table_grid", "--out", str(tmp_path / "file" / "out")])
+    assert exc.value.code == 2 and "--out" in capsys.readouterr().err
     for flags in (
         ["--engine", "local", "--scheduler", "tcp://127.0.0.1:1"],
         ["--engine", "dask", "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"],
@@ -257,9 +262,9 @@ def test_bad_command_lines_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_a_push_after_the_task_exits_2_naming_push_start(
     tmp_path: Path, data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    spec = write_spec(tmp_path, "[grid]\nvariant = 'entire'\npush_start = 30.0\n")  # the stored task is 8 s long
+    spec = write_spec(tmp_path, "[grid]\nvariant = 'entire'\npush_start = 12.0\n")  # the stored task is 8 s long
     assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--data", str(data)]) == 2
-    assert "push_start 30 s is after the end of the task" in capsys.readouterr().err
+    assert "push_start 12 s is after the end of the task (8.0 s)" in capsys.readouterr().err
 
 
 def test_case_ids_hash_the_parameters_not_their_spelling() -> None:

@@ -8,6 +8,7 @@ from app.experiment import Episode, metrics, run_episode
 from app.learning import load_or_learn
 from app.robot import ARMS, RobotConfig
 from app.sim import PushProfile
+from app.trajectory import TaskSpec
 
 __all__ = [
     "ARMS",
@@ -17,6 +18,7 @@ __all__ = [
     "Gains",
     "PushProfile",
     "RobotConfig",
+    "TaskSpec",
     "cmp_filename",
     "load_or_learn",
     "metrics",

@@ -40,7 +40,16 @@ from typing import Any, Literal, NamedTuple, get_args, get_origin, get_type_hint
 import numpy as np
 
 from app.errors import InputError, UnknownNameError
-from app.sweep._core import ARMS, VARIANTS, ControllerConfig, Gains, PushProfile, RobotConfig, variant_switches
+from app.sweep._core import (
+    ARMS,
+    VARIANTS,
+    ControllerConfig,
+    Gains,
+    PushProfile,
+    RobotConfig,
+    TaskSpec,
+    variant_switches,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -178,6 +187,9 @@ def _normalise(p: Parameter, value: Any, where: str) -> Any:
 def _check(p: Parameter, value: Any, where: str) -> None:
     """Build what the value configures, so the dataclasses' own checks judge it."""
     params = {**_DEFAULTS, p.name: value}
+    task_s = TaskSpec().duration_s  # the task every CMP is learned for (a stored one is checked once loaded)
+    if p.name == "push_start" and value > task_s:
+        raise SpecError(f"{where}: {value:g} s is after the end of the task ({task_s:g} s)")
     try:
         if p.target == "variant":
             variant_switches(value)
