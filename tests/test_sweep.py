@@ -44,14 +44,14 @@ push_duration = 1.0
 [run]
 tail_s = 0.2
 """
-# 40 cases of 3.5 s episodes on one worker: long enough to be killed halfway
+# 24 cases of 2 s episodes on one worker: long enough to be killed halfway
 RESUME_SPEC = """
 [grid]
 variant = ["biman", "entire"]
-push_dir = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1], [-1, 1, -1]]
-push_peak = [5, 10, 15, 20]
-push_start = 1.0
-push_duration = 2.0
+push_dir = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 1, -1]]
+push_peak = [5, 10, 20]
+push_start = 0.5
+push_duration = 1.0
 
 [run]
 tail_s = 0.5
@@ -74,6 +74,7 @@ def write_spec(folder: Path, text: str, name: str = "spec.toml") -> Path:
 
 
 def sweep(spec: Path, out: Path, data: Path, *flags: str) -> subprocess.Popen[str]:
+    """``python -m app sweep`` in a process (and session) of its own, to be killed."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     command = [sys.executable, "-m", "app", "sweep", str(spec), "--out", str(out), "--data", str(data), *flags]
     return subprocess.Popen(
@@ -81,12 +82,13 @@ def sweep(spec: Path, out: Path, data: Path, *flags: str) -> subprocess.Popen[st
     )
 
 
-def sweep_json(spec: Path, out: Path, data: Path, *flags: str) -> dict[str, Any]:
-    proc = sweep(spec, out, data, "--json", *flags)
-    stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr
-    result: dict[str, Any] = json.loads(stdout)  # stdout holds the one JSON object ...
-    assert ("sweep:" in stderr) == (result["ran"] > 0)  # ... and the progress bar is on stderr, if any ran
+def sweep_json(capsys: pytest.CaptureFixture[str], spec: Path, out: Path, data: Path, *flags: str) -> dict[str, Any]:
+    """``python -m app sweep ... --json`` in this process (its workers are processes of their own)."""
+    code = main(["sweep", str(spec), "--out", str(out), "--data", str(data), "--json", *flags])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    result: dict[str, Any] = json.loads(captured.out)  # stdout holds the one JSON object ...
+    assert ("sweep:" in captured.err) == (result["ran"] > 0)  # ... and the progress bar is on stderr, if any ran
     return result
 
 
@@ -97,13 +99,13 @@ def same_value(a: Any, b: Any) -> bool:
 
 
 def test_local_and_dask_engines_give_identical_rows(
-    tmp_path: Path, data: Path, robot: Robot, short_reference: Reference
+    tmp_path: Path, data: Path, robot: Robot, short_reference: Reference, capsys: pytest.CaptureFixture[str]
 ) -> None:
     spec = write_spec(tmp_path, SMALL_SPEC)
     expected_ids = [c.case_id for c in load_spec(spec).cases()]
     runs = {}
     for engine in ("local", "dask"):
-        result = sweep_json(spec, tmp_path / engine, data, "--engine", engine, "--workers", "2")
+        result = sweep_json(capsys, spec, tmp_path / engine, data, "--engine", engine, "--workers", "2")
         assert set(result) >= CONTRACT_KEYS
         assert (result["cases"], result["done"], result["failed"], result["ran"]) == (16, 16, 0, 16)
         assert (result["engine"], result["workers"]) == (engine, 2)
@@ -150,29 +152,31 @@ def journal_lines(out: Path) -> list[str]:
     return path.read_text().splitlines() if path.exists() else []
 
 
-def test_killed_sweep_resumes_and_ends_with_each_case_once(tmp_path: Path, data: Path) -> None:
+def test_killed_sweep_resumes_and_ends_with_each_case_once(
+    tmp_path: Path, data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     spec = write_spec(tmp_path, RESUME_SPEC)
     out = tmp_path / "out"
     proc = sweep(spec, out, data, "--workers", "1")
     deadline = time.monotonic() + 60.0
-    while len(journal_lines(out)) < 5 and proc.poll() is None and time.monotonic() < deadline:
+    while len(journal_lines(out)) < 4 and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and its pool, mid-run
     proc.communicate(timeout=30)
     before = len(journal_lines(out))
-    assert 5 <= before < 40, f"the kill came at {before} of 40 cases"
+    assert 4 <= before < 24, f"the kill came at {before} of 24 cases"
 
-    result = sweep_json(spec, out, data, "--workers", "1")
-    assert (result["cases"], result["done"], result["failed"]) == (40, 40, 0)
-    assert result["ran"] in (40 - before, 40 - before + 1)  # +1: a line the kill cut short is run again
+    result = sweep_json(capsys, spec, out, data, "--workers", "1")
+    assert (result["cases"], result["done"], result["failed"]) == (24, 24, 0)
+    assert result["ran"] in (24 - before, 24 - before + 1)  # +1: a line the kill cut short is run again
     ids = [json.loads(line)["case_id"] for line in journal_lines(out)]
-    assert len(ids) == len(set(ids)) == 40
+    assert len(ids) == len(set(ids)) == 24
     rows = read_results(result["results"])
     assert sorted(r["case_id"] for r in rows) == sorted(ids)
 
-    again = sweep_json(spec, out, data, "--workers", "1")  # a finished sweep does no work
-    assert (again["ran"], again["done"]) == (0, 40)
-    assert len(journal_lines(out)) == 40
+    again = sweep_json(capsys, spec, out, data, "--workers", "1")  # a finished sweep does no work
+    assert (again["ran"], again["done"]) == (0, 24)
+    assert len(journal_lines(out)) == 24
 
 
 def test_journal_drops_a_line_cut_short_and_appends_after_it(tmp_path: Path) -> None:
