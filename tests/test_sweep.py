@@ -200,6 +200,7 @@ BAD_SPECS = [
     ("push_dir = []", "push_dir: an empty list gives no cases"),
     ("variant = ['fast']", "variant"),
     ("load = [11]", "load"),
+    ("load = [2.5, 2.504]", "load: 2.504 kg has more than 2 decimals"),
     ("K_q_nm_per_rad = [-1]", "K_q_nm_per_rad"),
     ("vft_translation = ['forces']", "vft_translation"),
     ("push_arm = []", "push_arm"),

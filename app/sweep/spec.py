@@ -76,6 +76,8 @@ TABLES = ("grid", "run", "sample")
 RUN_KEYS = ("tail_s",)
 SAMPLE_KEYS = ("n", "seed")
 MAX_TAIL_S = 600.0
+#: Loads are told apart to this many decimals of a kg: the CMP store names its files so (cmp_filename).
+LOAD_DECIMALS = 2
 #: More cases than this in one sweep is refused: draw a [sample] instead.
 MAX_CASES = 1_000_000
 BUILTIN_PREFIX = "builtin:"
@@ -190,6 +192,8 @@ def _check(p: Parameter, value: Any, where: str) -> None:
     task_s = TaskSpec().duration_s  # the task every CMP is learned for (a stored one is checked once loaded)
     if p.name == "push_start" and value > task_s:
         raise SpecError(f"{where}: {value:g} s is after the end of the task ({task_s:g} s)")
+    if p.name == "load" and round(value, LOAD_DECIMALS) != value:
+        raise SpecError(f"{where}: {value!r} kg has more than {LOAD_DECIMALS} decimals (CMPs are stored per 0.01 kg)")
     try:
         if p.target == "variant":
             variant_switches(value)
