@@ -25,10 +25,10 @@ from app.learning import StiffRun
 from app.robot import Robot
 from app.sim import PushProfile
 from app.sweep._core import cmp_filename
-from app.sweep.runner import TIMING_COLUMNS
+from app.sweep.runner import TIMING_COLUMNS, CaseRunner
 from app.sweep.spec import SpecError, builtin_specs, load_spec, parse_spec
 from app.sweep.store import JOURNAL_NAME, ResultStore, read_results
-from app.sweep.summary import pareto_front
+from app.sweep.summary import pareto_front, write_summary
 
 REPO = Path(app.__file__).resolve().parent.parent
 # 16 cases of 1.7 s episodes: both engines run them in seconds
@@ -315,3 +315,18 @@ def test_the_table_grid_is_a_built_in_spec() -> None:
     assert {c.params["push_dir"] for c in cases} == set(grid.DIRECTIONS)
     with pytest.raises(SpecError, match="tail_s"):
         parse_spec({"grid": {"variant": "all"}, "run": {"tail_s": "long"}}, "x")
+
+
+def test_a_case_the_core_refuses_is_a_failed_row_listed_in_the_summary(tmp_path: Path, data: Path) -> None:
+    spec = parse_spec({"grid": {"variant": "entire", "push_start": [1.0, 12.0]}, "run": {"tail_s": 0.1}}, "s")
+    cases = spec.cases()
+    runner = CaseRunner(str(data))  # the stored task is 8 s long: a push at 12 s cannot run
+    rows = [runner.run(case) for case in cases]
+    assert rows[0]["status"] == "ok" and rows[0]["applied_n"] > 0.0
+    assert rows[1]["status"] == "failed" and "push_start 12 s" in rows[1]["error"]
+    with ResultStore(tmp_path) as store:
+        results = store.write_results(rows)
+    assert [r["status"] for r in read_results(results)] == ["ok", "failed"]
+    summary, _ = write_summary(tmp_path, spec, rows, results)
+    text = summary.read_text()
+    assert "1 failed" in text and "## Failed cases: 1" in text and cases[1].case_id in text
