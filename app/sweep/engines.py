@@ -1,8 +1,8 @@
 """The engines that run a sweep's cases: a local process pool (the default) or Dask ``distributed``.
 
 Both run the same function (app.sweep.runner.run_case) in fresh worker processes, so they give the
-same rows. ``run_cases`` keeps a bounded window of cases in flight, so a sweep of a million cases
-holds a few futures, not a million.
+same rows. ``run_cases`` keeps a bounded window of cases in flight, so a sweep of 100,000 cases
+holds a few futures, not 100,000.
 """
 
 from __future__ import annotations

@@ -78,8 +78,9 @@ SAMPLE_KEYS = ("n", "seed")
 MAX_TAIL_S = 600.0
 #: Loads are told apart to this many decimals of a kg: the CMP store names its files so (cmp_filename).
 LOAD_DECIMALS = 2
-#: More cases than this in one sweep is refused: draw a [sample] instead.
-MAX_CASES = 1_000_000
+#: More cases than this in one sweep is refused (a sweep holds its rows in memory, a few kB each, to
+#: write the results and the summary): draw a [sample], or split the study into several sweeps.
+MAX_CASES = 200_000
 BUILTIN_PREFIX = "builtin:"
 SPECS_PACKAGE, SPECS_FOLDER = "app", "specs"
 
