@@ -330,3 +330,18 @@ def test_a_case_the_core_refuses_is_a_failed_row_listed_in_the_summary(tmp_path:
     summary, _ = write_summary(tmp_path, spec, rows, results)
     text = summary.read_text()
     assert "1 failed" in text and "## Failed cases: 1" in text and cases[1].case_id in text
+
+
+def test_without_pyarrow_the_rows_go_to_csv_exactly(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    rows = [
+        {"case_id": "a", "status": "ok", "push_dir": (0.0, 1.0, 0.0), "x_m": 1 / 3, "diverged": False},
+        {"case_id": "b", "status": "failed", "error": "no", "push_dir": (1.0, 0.0, 0.0), "x_m": None},
+    ]
+    with ResultStore(tmp_path) as store:
+        parquet = store.write_results(rows)
+        monkeypatch.setattr("app.sweep.store.results_format", lambda: "csv")
+        path = store.write_results(rows)
+    assert path.name == "results.csv" and not parquet.exists()  # no stale file of the other format
+    back = read_results(path)
+    assert float(back[0]["x_m"]) == 1 / 3 and back[1]["x_m"] == "" and json.loads(back[0]["push_dir"]) == [0, 1, 0]
+    assert list(back[0])[:3] == ["case_id", "status", "error"]
