@@ -96,15 +96,18 @@ class CaseRunner:
     def run(self, case: Case) -> dict[str, Any]:
         """The case's row: its id, parameters, status, and every metric of the experiment JSON.
 
+        ``wall_s`` is the case's own time: its runs (the one without a push too, unless this worker
+        kept it from an earlier case) and its metrics.
+
         A case whose inputs the core refuses (a BimanualCmpError) gives a row with status "failed" and
         the message; a diverged run is a result (status "ok", diverged true).
         """
         p = case.params
-        wall0 = time.perf_counter()
         row: dict[str, Any] = {"case_id": case.case_id, **p}
         try:
             push, config = build_push(p), build_config(p)
-            task = self.task(p["load"], p["redundant"])
+            task = self.task(p["load"], p["redundant"])  # loaded once per worker: not the case's time
+            wall0 = time.perf_counter()
             check_push_start(p, task.duration_s)
             duration = episode_s(case, task.duration_s)
             key = (p["load"], p["redundant"], p["variant"], config, duration)
