@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from app.cmp.store import cmp_filename  # where the tests store a CMP
-from app.control import VARIANTS, ControllerConfig, Gains, reference_from_cmp, variant_switches
+from app.control import VARIANTS, ControllerConfig, Gains, Reference, reference_from_cmp, variant_switches
 from app.experiment import Episode, metrics, run_episode
 from app.learning import load_or_learn
-from app.robot import ARMS, RobotConfig
+from app.robot import ARMS, Robot, RobotConfig
 from app.sim import PushProfile
 from app.trajectory import TaskSpec
 
@@ -17,6 +17,8 @@ __all__ = [
     "Episode",
     "Gains",
     "PushProfile",
+    "Reference",
+    "Robot",
     "RobotConfig",
     "TaskSpec",
     "cmp_filename",

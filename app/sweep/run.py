@@ -62,8 +62,9 @@ def run_sweep(
         progress: show progress bars on stderr.
 
     Returns:
-        cases, done (rows that ran), failed, ran (cases run by this call), wall_s, results (the path),
-        summary and figure (paths), engine, workers (the engine's worker count; None if none started).
+        cases, done (cases with a row of status ok), failed (rows of status failed), ran (cases run by
+        this call), wall_s, results (the path), summary and figure (paths), engine, workers (the
+        engine's worker count; None for a cluster that was not contacted).
     """
     wall0 = time.perf_counter()
     if engine not in ENGINES:

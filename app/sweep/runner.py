@@ -18,7 +18,16 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from app.errors import BimanualCmpError, InputError
-from app.sweep._core import ControllerConfig, Episode, load_or_learn, metrics, reference_from_cmp, run_episode
+from app.sweep._core import (
+    ControllerConfig,
+    Episode,
+    Reference,
+    Robot,
+    load_or_learn,
+    metrics,
+    reference_from_cmp,
+    run_episode,
+)
 from app.sweep.spec import Case, build_config, build_push
 
 logger = logging.getLogger(__name__)
@@ -27,15 +36,15 @@ logger = logging.getLogger(__name__)
 TIMING_COLUMNS = ("wall_s", "realtime_factor")
 #: Runs without a push kept per worker (each holds every tick of an episode: a few MB).
 FREE_RUNS_KEPT = 8
-#: Ticks of the warm-up episode that loads (or compiles) the kernels.
+#: Length of the warm-up episode that loads (or compiles) the kernels [s].
 WARMUP_S = 0.02
 
 
 class Task(NamedTuple):
     """A learned task on one robot: the robot, the controller's reference and its length [s]."""
 
-    robot: Any
-    reference: Any
+    robot: Robot
+    reference: Reference
     duration_s: float
 
 
