@@ -309,7 +309,8 @@ def test_pareto_front_matches_brute_force(rng: np.random.Generator) -> None:
 def test_the_table_grid_is_a_built_in_spec() -> None:
     from app import grid
 
-    assert "table_grid" in builtin_specs()
+    assert {"table_grid", "gain_study"} <= set(builtin_specs())
+    assert all(load_spec(f"builtin:{name}").n_cases > 0 for name in builtin_specs())  # each one checks out
     cases = load_spec("builtin:table_grid").cases()
     assert grid.GRID_SPEC.cases() == cases and len({c.case_id for c in cases}) == len(cases)
     assert {c.params["push_dir"] for c in cases} == set(grid.DIRECTIONS)
