@@ -73,6 +73,8 @@ def run_sweep(
         raise InputError("--scheduler needs --engine dask")
     if engine == "dask":
         import_distributed()  # a missing extra is said before anything is learned
+    if data is not None:
+        data = str(Path(data).resolve())  # the workers may run elsewhere (another cwd, another node)
     n_workers = workers or default_workers()
     reported: int | None = None if scheduler is not None else n_workers  # a cluster's is known once it runs
     cases = spec.cases()
