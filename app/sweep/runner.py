@@ -33,7 +33,7 @@ from app.sweep.spec import Case, build_config, build_push
 logger = logging.getLogger(__name__)
 
 #: Columns that measure the machine rather than the controller: the only ones that differ between runs.
-TIMING_COLUMNS = ("wall_s", "realtime_factor")
+TIMING_COLUMNS = ("wall_s", "cpu_s", "realtime_factor")
 #: Runs without a push kept per worker (each holds every tick of an episode: a few MB).
 FREE_RUNS_KEPT = 8
 #: Length of the warm-up episode that loads (or compiles) the kernels [s].
@@ -106,7 +106,8 @@ class CaseRunner:
         """The case's row: its id, parameters, status, and every metric of the experiment JSON.
 
         ``wall_s`` is the case's own time: its runs (the one without a push too, unless this worker
-        kept it from an earlier case) and its metrics.
+        kept it from an earlier case) and its metrics; ``cpu_s`` the CPU time of the same (what the
+        case costs when other programs share the cores).
 
         A case whose inputs the core refuses (a BimanualCmpError) gives a row with status "failed" and
         the message; a diverged run is a result (status "ok", diverged true).
@@ -116,7 +117,7 @@ class CaseRunner:
         try:
             push, config = build_push(p), build_config(p)
             task = self.task(p["load"], p["redundant"])  # loaded once per worker: not the case's time
-            wall0 = time.perf_counter()
+            wall0, cpu0 = time.perf_counter(), time.process_time()
             check_push_start(p, task.duration_s)
             duration = episode_s(case, task.duration_s)
             key = (p["load"], p["redundant"], p["variant"], config, duration)
@@ -131,10 +132,10 @@ class CaseRunner:
         result = metrics(pushed, free, push)
         dt_s = task.robot.mj_model.opt.timestep
         sim_s = dt_s * (len(pushed.t_s) + (0 if pushed is free else len(free.t_s)))
-        wall_s = time.perf_counter() - wall0
+        wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
         row.update(status="ok", error=None)
         row.update((k, v) for k, v in result.items() if k not in p)
-        row.update(sim_s=sim_s, wall_s=wall_s, realtime_factor=sim_s / wall_s)
+        row.update(sim_s=sim_s, wall_s=wall_s, cpu_s=cpu_s, realtime_factor=sim_s / wall_s)
         return row
 
 
