@@ -211,7 +211,9 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.grid:
         from app.grid import run_grid
 
-        paths += run_grid(args.out, args.load, args.data)
+        grid_paths = run_grid(args.out, args.load, args.data)
+        print(grid_paths[0].read_text())  # grid.md: the tallies the README quotes
+        paths += grid_paths
     for p in paths:
         print(p)
     return 0

@@ -169,6 +169,16 @@ def run_episode(
     )
 
 
+def hand_distance_error(episode: Episode, k: int) -> float:
+    """|p_2 - p_1| minus the desired distance at tick k [m] (> 0: the hands are farther apart).
+
+    The desired distance is |p_reld| = |R_abs p_reld^abs| = |p_rel + e_rel| (eq. rel_error), so it
+    comes from the recorded error without the reference.
+    """
+    p_rel = episode.tcp_m[k, 1] - episode.tcp_m[k, 0]
+    return float(np.linalg.norm(p_rel) - np.linalg.norm(p_rel + episode.e_task[k, 6:9]))
+
+
 def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[str, Any]:
     """Table I metrics at the maximum perturbation, plus tracking, compliance and the true force.
 
@@ -177,6 +187,10 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
     tracking_*: the largest errors of the run without the push; compliance_m_per_n: the absolute
     displacement per newton; rel_rejection_m_per_n: the relative error per newton;
     other_arm_along_push_m: how far the *other* TCP moved along the push direction (vs the free run).
+    The paper's relative error also moves when the absolute frame turns (its target is R_abs p_reld),
+    so two more keys there: hand_distance_error_m, |p_2 - p_1| minus the desired distance |p_reld|
+    (signed: > 0 the hands are farther apart than desired), and rel_rot_error_rad, the relative
+    orientation error's norm.
     """
     def free_max(rows: slice) -> float | None:
         return float(np.linalg.norm(free.e_task[:, rows], axis=1).max()) if len(free.t_s) else None
@@ -194,6 +208,8 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
         out.update(
             abs_error_m=float(np.linalg.norm(pushed.e_task[k, 0:3])),
             rel_error_m=float(np.linalg.norm(pushed.e_task[k, 6:9])),
+            rel_rot_error_rad=float(np.linalg.norm(pushed.e_task[k, 9:12])),
+            hand_distance_error_m=hand_distance_error(pushed, k),
             perturbation_n=float(np.linalg.norm(pushed.wrench_est[k, :, :3], axis=1).max()),
             applied_n=0.0,
         )
@@ -213,6 +229,7 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
         abs_error_m=abs_err,
         rel_error_m=rel_err,
         rel_rot_error_rad=rel_rot_err,
+        hand_distance_error_m=hand_distance_error(pushed, k),
         posture_dev_rad=float(np.linalg.norm(pushed.q[k] - pushed.q_d[k])),
         perturbation_n=float(np.linalg.norm(estimated)),
         applied_n=float(applied[k]),

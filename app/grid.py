@@ -1,8 +1,10 @@
-"""``python -m app table --grid``: the paper's force translation against the posture-compensated one.
+"""``python -m app table --grid``: every force translation against the variants without one, push by push.
 
-A grid of pushes (both arms, eight directions, two magnitudes) for the ``vft`` and ``entire`` variants
-with each translation; per cell the relative error and the absolute compliance at the maximum
-perturbation. Runs on every core (one process each), writes grid.md, grid.csv and grid.png.
+A grid of pushes (both arms, 18 directions, two magnitudes up to the demo's 60 N). On each push run
+``rec`` and ``biman`` once (they copy no force) and ``vft`` and ``entire`` with each translation; per
+run the Table I errors at the maximum perturbation, the hands' distance and the estimate. The tallies
+(``tallies``) compare them push by push, e.g. "rel(entire) < rel(biman) in N of M pushes", and are
+written to grid.md with grid.csv (one row per run) and grid.png. Runs on every core (one process each).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import csv
 import itertools
 import os
+from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -22,6 +25,7 @@ from app.experiment import Episode, PushProfile, metrics, reference_from_cmp, ru
 from app.learning import load_or_learn
 from app.robot import ARMS
 
+#: The six axes, the eight cube diagonals and the four horizontal diagonals (normalised by PushProfile).
 DIRECTIONS: tuple[tuple[float, float, float], ...] = (
     (1.0, 0.0, 0.0),
     (-1.0, 0.0, 0.0),
@@ -29,15 +33,56 @@ DIRECTIONS: tuple[tuple[float, float, float], ...] = (
     (0.0, -1.0, 0.0),
     (0.0, 0.0, 1.0),
     (0.0, 0.0, -1.0),
-    (1.0, 1.0, 1.0),
-    (-1.0, 1.0, -1.0),
+    *((x, y, z) for x in (1.0, -1.0) for y in (1.0, -1.0) for z in (1.0, -1.0)),
+    (1.0, 1.0, 0.0),
+    (1.0, -1.0, 0.0),
+    (-1.0, 1.0, 0.0),
+    (-1.0, -1.0, 0.0),
 )
-MAGNITUDES_N = (10.0, 25.0)
-GRID_VARIANTS = ("vft", "entire")
+#: A push of the paper's size and one at the live demo's clamp.
+MAGNITUDES_N = (20.0, 60.0)
+#: Variants that copy no force: run once per push, whatever the translation.
+BASELINE_VARIANTS = ("rec", "biman")
+TRANSLATED_VARIANTS = ("vft", "entire")
+#: The translation column of the baseline rows.
+NO_TRANSLATION = "-"
 PUSH_START_S, PUSH_DURATION_S = 2.0, 3.0
-EPISODE_S = PUSH_START_S + PUSH_DURATION_S + 0.5
+#: Two seconds after the bump, so a loop that goes unstable late is caught too.
+EPISODE_S = PUSH_START_S + PUSH_DURATION_S + 2.0
+#: The metrics kept per run (grid.csv's columns after the push's).
+METRIC_KEYS = (
+    "abs_error_m",
+    "rel_error_m",
+    "hand_distance_error_m",
+    "rel_rot_error_rad",
+    "compliance_m_per_n",
+    "rel_rejection_m_per_n",
+    "perturbation_n",
+    "applied_n",
+    "estimate_error_n",
+    "other_arm_along_push_m",
+    "diverged",
+)
 
+Job = tuple[str, str, str, tuple[float, float, float], float]
 _WORKER: dict[str, Any] = {}
+
+
+def grid_jobs(translations: Iterable[str] = VFT_TRANSLATIONS) -> list[Job]:
+    """(translation, variant, arm, direction, peak) of every run: the baselines once per push."""
+    variants = [(NO_TRANSLATION, v) for v in BASELINE_VARIANTS]
+    variants += list(itertools.product(translations, TRANSLATED_VARIANTS))
+    return [
+        (translation, variant, arm, direction, peak)
+        for arm, direction, peak in itertools.product(ARMS, DIRECTIONS, MAGNITUDES_N)
+        for translation, variant in variants
+    ]
+
+
+def _config(translation: str) -> ControllerConfig:
+    if translation == NO_TRANSLATION:
+        return ControllerConfig()
+    return ControllerConfig(vft_translation=translation)  # type: ignore[arg-type]
 
 
 def _init_worker(load_kg: float, data: str | None) -> None:
@@ -48,18 +93,17 @@ def _init_worker(load_kg: float, data: str | None) -> None:
 def _free_run(translation: str, variant: str) -> Episode:
     key = (translation, variant)
     if key not in _WORKER["free"]:
-        config = ControllerConfig(vft_translation=translation)  # type: ignore[arg-type]
         _WORKER["free"][key] = run_episode(
-            _WORKER["robot"], _WORKER["reference"], config, variant, None, duration_s=EPISODE_S
+            _WORKER["robot"], _WORKER["reference"], _config(translation), variant, None, duration_s=EPISODE_S
         )
     episode: Episode = _WORKER["free"][key]
     return episode
 
 
-def _cell(job: tuple[str, str, str, tuple[float, float, float], float]) -> dict[str, Any]:
+def _cell(job: Job) -> dict[str, Any]:
     translation, variant, arm, direction, peak = job
     push = PushProfile(arm, direction, peak, PUSH_START_S, PUSH_DURATION_S)
-    config = ControllerConfig(vft_translation=translation)  # type: ignore[arg-type]
+    config = _config(translation)
     pushed = run_episode(_WORKER["robot"], _WORKER["reference"], config, variant, push, duration_s=EPISODE_S)
     m = metrics(pushed, _free_run(translation, variant), push)
     return {
@@ -68,39 +112,135 @@ def _cell(job: tuple[str, str, str, tuple[float, float, float], float]) -> dict[
         "arm": arm,
         "direction": ",".join(f"{c:g}" for c in direction),
         "peak_n": peak,
-        **{
-            k: m.get(k)
-            for k in (
-                "abs_error_m",
-                "rel_error_m",
-                "compliance_m_per_n",
-                "rel_rejection_m_per_n",
-                "perturbation_n",
-                "other_arm_along_push_m",
-                "diverged",
-            )
-        },
+        **{k: m.get(k) for k in METRIC_KEYS},
     }
 
 
 def run_grid(
     out_dir: str | os.PathLike[str], load_kg: float = 2.5, data: str | None = None, workers: int | None = None
 ) -> list[Path]:
-    """Run the grid and write its table and plot; returns the paths written."""
+    """Run the grid and write its tallies, table and plot; returns the paths written (grid.md first)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     load_or_learn(load_kg, folder=data)  # learn once here, not in every worker
-    jobs = list(itertools.product(VFT_TRANSLATIONS, GRID_VARIANTS, ARMS, DIRECTIONS, MAGNITUDES_N))
+    jobs = grid_jobs()
     workers = workers or max(1, min(4, os.cpu_count() or 1))
     with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(load_kg, data)) as pool:
-        rows = list(tqdm(pool.map(_cell, jobs), total=len(jobs), desc="grid", unit="push"))
+        rows = list(tqdm(pool.map(_cell, jobs, chunksize=4), total=len(jobs), desc="grid", unit="run"))
     return write_grid(out, rows)
 
 
+# -- the tallies ---------------------------------------------------------------------------------
+
+Push = tuple[str, str, float]  # arm, direction, peak [N]
+
+
+def _by_push(rows: list[dict[str, Any]], translation: str, variant: str) -> dict[Push, dict[str, Any]]:
+    return {
+        (r["arm"], r["direction"], r["peak_n"]): r
+        for r in rows
+        if r["translation"] == translation and r["variant"] == variant
+    }
+
+
+def _count(
+    a: dict[Push, dict[str, Any]],
+    b: dict[Push, dict[str, Any]],
+    holds: Callable[[dict[str, Any], dict[str, Any]], bool],
+) -> tuple[int, int, list[Push]]:
+    """On the pushes where neither run diverged: how many satisfy holds(a, b), of how many, and where not."""
+    pushes = [p for p in a if p in b and not a[p]["diverged"] and not b[p]["diverged"]]
+    failed = [p for p in pushes if not holds(a[p], b[p])]
+    return len(pushes) - len(failed), len(pushes), failed
+
+
+def _where(pushes: list[Push], limit: int = 6) -> str:
+    if not pushes:
+        return ""
+    shown = ", ".join(f"{arm} ({d}) {peak:g} N" for arm, d, peak in pushes[:limit])
+    more = f" and {len(pushes) - limit} more" if len(pushes) > limit else ""
+    return f"; not in: {shown}{more}"
+
+
+def _rel_lower(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(a["rel_error_m"] < b["rel_error_m"])
+
+
+def _softer(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(a["abs_error_m"] >= 1.5 * b["abs_error_m"])
+
+
+def _rel_far_below(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(a["rel_error_m"] <= 0.2 * b["rel_error_m"])
+
+
+def _distance_closer(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return bool(abs(a["hand_distance_error_m"]) < abs(b["hand_distance_error_m"]))
+
+
+def _estimate_line(label: str, cell: dict[Push, dict[str, Any]]) -> str:
+    ok = [(p, r) for p, r in cell.items() if not r["diverged"]]
+    if not ok:
+        return f"- estimate, {label}: every run diverged"
+    errors = np.array([r["estimate_error_n"] / r["applied_n"] for _, r in ok])
+    worst = int(np.argmax(errors))
+    arm, d, peak = ok[worst][0]
+    return (
+        f"- estimate error, {label}: median {np.median(errors):.1%}, largest {errors[worst]:.1%} "
+        f"({arm} ({d}) {peak:g} N), above 5 % in {int((errors > 0.05).sum())} and above 10 % in "
+        f"{int((errors > 0.10).sum())} of {len(ok)} pushes"
+    )
+
+
+def tallies(rows: list[dict[str, Any]]) -> list[str]:
+    """The grid's claims push by push, as Markdown lines ("rel(entire) < rel(biman) in N of M pushes")."""
+    rec = _by_push(rows, NO_TRANSLATION, "rec")
+    biman = _by_push(rows, NO_TRANSLATION, "biman")
+    pushes = sorted({(r["arm"], r["direction"], r["peak_n"]) for r in rows})
+    translations = [t for t in VFT_TRANSLATIONS if any(r["translation"] == t for r in rows)]
+    lines = [f"## Tallies over {len(pushes)} pushes", ""]
+    for name, cell in (("rec", rec), ("biman", biman)):
+        lines.append(f"- diverged, {name}: {sum(r['diverged'] for r in cell.values())} of {len(cell)}")
+    n, m, failed = _count(biman, rec, _rel_far_below)
+    lines.append(f"- rel(biman) <= 0.2 rel(rec) in {n} of {m} pushes{_where(failed)}")
+    for name, cell in (("rec", rec), ("biman", biman)):
+        lines.append(_estimate_line(name, cell))
+    for t in translations:
+        vft, entire = _by_push(rows, t, "vft"), _by_push(rows, t, "entire")
+        lines += ["", f"### translation `{t}`", ""]
+        for name, cell in (("vft", vft), ("entire", entire)):
+            lines.append(f"- diverged, {name}: {sum(r['diverged'] for r in cell.values())} of {len(cell)}")
+        for label, a, b, holds in (
+            ("rel(entire) < rel(biman)", entire, biman, _rel_lower),
+            ("abs(entire) >= 1.5 abs(biman)", entire, biman, _softer),
+            ("abs(vft) >= 1.5 abs(biman)", vft, biman, _softer),
+            ("rel(entire) <= 0.2 rel(rec)", entire, rec, _rel_far_below),
+            ("|hand distance error(entire)| < |hand distance error(biman)|", entire, biman, _distance_closer),
+        ):
+            n, m, failed = _count(a, b, holds)
+            lines.append(f"- {label} in {n} of {m} pushes{_where(failed)}")
+        for peak in MAGNITUDES_N:
+            at = {p: r for p, r in entire.items() if p[2] == peak}
+            n, m, _ = _count(at, biman, _rel_lower)
+            lines.append(f"  - at {peak:g} N: rel(entire) < rel(biman) in {n} of {m}")
+        for arm in ARMS:
+            at = {p: r for p, r in entire.items() if p[0] == arm}
+            n, m, _ = _count(at, biman, _rel_lower)
+            lines.append(f"  - pushing the {arm} arm: rel(entire) < rel(biman) in {n} of {m}")
+        lines.append(_estimate_line(f"entire with `{t}`", entire))
+        if t != VFT_TRANSLATIONS[0]:
+            paper = _by_push(rows, VFT_TRANSLATIONS[0], "entire")
+            n, m, _ = _count(entire, paper, _rel_lower)
+            lines.append(f"- against `{VFT_TRANSLATIONS[0]}` (entire): lower relative error in {n} of {m} pushes")
+            n, m, _ = _count(entire, paper, lambda a, b: bool(a["abs_error_m"] > b["abs_error_m"]))
+            lines.append(f"- against `{VFT_TRANSLATIONS[0]}` (entire): more absolute compliance in {n} of {m} pushes")
+    return lines
+
+
 def summarize(rows: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, float]]:
-    """Per (translation, variant): median and worst relative error per newton, median compliance."""
+    """Per (translation, variant): runs, diverged, median and worst relative error per newton, median compliance."""
     out = {}
-    for translation, variant in itertools.product(VFT_TRANSLATIONS, GRID_VARIANTS):
+    for translation, variant in dict.fromkeys((r["translation"], r["variant"]) for r in rows):
         cell = [r for r in rows if r["translation"] == translation and r["variant"] == variant]
         ok = [r for r in cell if not r["diverged"]]
         rel = np.array([r["rel_rejection_m_per_n"] for r in ok]) if ok else np.array([np.nan])
@@ -115,6 +255,28 @@ def summarize(rows: list[dict[str, Any]]) -> dict[tuple[str, str], dict[str, flo
     return out
 
 
+def grid_markdown(rows: list[dict[str, Any]]) -> str:
+    pushes = {(r["arm"], r["direction"], r["peak_n"]) for r in rows}
+    lines = [
+        "# Force translations, push by push",
+        "",
+        f"{len(pushes)} pushes: both arms, {len(DIRECTIONS)} directions, {len(MAGNITUDES_N)} magnitudes "
+        f"({', '.join(f'{m:g}' for m in MAGNITUDES_N)} N), a {PUSH_DURATION_S:g} s sin^2 bump from "
+        f"t = {PUSH_START_S:g} s, runs of {EPISODE_S:g} s. Errors at the maximum perturbation; a diverged "
+        "run is left out of every comparison it is part of.",
+        "",
+        "| translation | variant | runs | diverged | relative error, median [mm/N] | worst [mm/N] "
+        "| absolute compliance, median [mm/N] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (translation, variant), s in summarize(rows).items():
+        lines.append(
+            f"| {translation} | {variant} | {s['runs']:.0f} | {s['diverged']:.0f} | {s['rel_mm_per_n_median']:.3f} "
+            f"| {s['rel_mm_per_n_worst']:.3f} | {s['compliance_mm_per_n_median']:.3f} |"
+        )
+    return "\n".join([*lines, "", *tallies(rows), ""])
+
+
 def write_grid(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
     import matplotlib
 
@@ -126,44 +288,46 @@ def write_grid(out: Path, rows: list[dict[str, Any]]) -> list[Path]:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    summary = summarize(rows)
-    lines = [
-        "# Force translation: the paper's (force) against posture-compensated (displacement)",
-        "",
-        f"{len(rows)} pushes: both arms, {len(DIRECTIONS)} directions, {len(MAGNITUDES_N)} magnitudes "
-        f"({', '.join(f'{m:g}' for m in MAGNITUDES_N)} N), a {PUSH_DURATION_S:g} s bump each.",
-        "",
-        "| translation | variant | runs | diverged | relative error, median [mm/N] | worst [mm/N] "
-        "| absolute compliance, median [mm/N] |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for (translation, variant), s in summary.items():
-        lines.append(
-            f"| {translation} | {variant} | {s['runs']:.0f} | {s['diverged']:.0f} | {s['rel_mm_per_n_median']:.3f} "
-            f"| {s['rel_mm_per_n_worst']:.3f} | {s['compliance_mm_per_n_median']:.3f} |"
-        )
     md_path = out / "grid.md"
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(grid_markdown(rows))
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    markers = {"force": "o", "displacement": "^"}
-    for ax, variant in zip(axes, GRID_VARIANTS, strict=True):
-        for translation in VFT_TRANSLATIONS:
-            cell = [
-                r for r in rows if r["variant"] == variant and r["translation"] == translation and not r["diverged"]
-            ]
-            ax.scatter(
-                [r["compliance_m_per_n"] * 1e3 for r in cell],
-                [r["rel_rejection_m_per_n"] * 1e3 for r in cell],
-                marker=markers[translation],
-                label=translation,
-                alpha=0.7,
-            )
-        ax.set_title(f"{variant}: each point one push")
-        ax.set_xlabel("absolute compliance [mm/N] (more is softer)")
-        ax.set_ylabel("relative error [mm/N] (less is better)")
-        ax.set_yscale("log")
-        ax.legend()
+    biman = _by_push(rows, NO_TRANSLATION, "biman")
+    translations = [t for t in VFT_TRANSLATIONS if any(r["translation"] == t for r in rows)]
+    fig, (ax_scatter, ax_ratio) = plt.subplots(1, 2, figsize=(11, 4.2))
+    ok_biman = [r for r in biman.values() if not r["diverged"]]
+    ax_scatter.scatter(
+        [r["compliance_m_per_n"] * 1e3 for r in ok_biman],
+        [r["rel_rejection_m_per_n"] * 1e3 for r in ok_biman],
+        marker="x",
+        color="0.4",
+        label="biman (no translation)",
+    )
+    for translation in translations:
+        entire = _by_push(rows, translation, "entire")
+        ok = [r for r in entire.values() if not r["diverged"]]
+        ax_scatter.scatter(
+            [r["compliance_m_per_n"] * 1e3 for r in ok],
+            [r["rel_rejection_m_per_n"] * 1e3 for r in ok],
+            alpha=0.7,
+            label=f"entire, {translation}",
+        )
+        ratios = sorted(
+            entire[p]["rel_error_m"] / biman[p]["rel_error_m"]
+            for p in entire
+            if p in biman and not entire[p]["diverged"] and not biman[p]["diverged"]
+        )
+        ax_ratio.plot(np.arange(1, len(ratios) + 1), ratios, ".-", label=f"entire, {translation}")
+    ax_scatter.set_title("each point one push")
+    ax_scatter.set_xlabel("absolute compliance [mm/N] (more is softer)")
+    ax_scatter.set_ylabel("relative error [mm/N] (less is better)")
+    ax_scatter.set_yscale("log")
+    ax_scatter.legend(fontsize=8)
+    ax_ratio.axhline(1.0, color="k", lw=0.8)
+    ax_ratio.set_yscale("log")
+    ax_ratio.set_title("rel(entire) / rel(biman), pushes sorted")
+    ax_ratio.set_xlabel("pushes, sorted by the ratio [count]")
+    ax_ratio.set_ylabel("relative error ratio [-] (below 1: entire wins)")
+    ax_ratio.legend(fontsize=8)
     fig.tight_layout()
     png_path = out / "grid.png"
     fig.savefig(png_path, dpi=120)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import logging
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -14,10 +16,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from app.controller import ControllerConfig
-from app.experiment import Episode, PushProfile, reference_from_cmp, run_experiment
+from app.controller import ControllerConfig, ExpectedTorque
+from app.experiment import TAU_TERM_NAMES, Episode, PushProfile, reference_from_cmp, run_experiment
 from app.learning import load_or_learn
 from app.robot import ARMS
+
+log = logging.getLogger(__name__)
 
 #: Table I of the paper (errors at the maximum perturbation); None where the paper has "/".
 PAPER_TABLE_I: dict[str, dict[str, float | None]] = {
@@ -37,12 +41,27 @@ VARIANT_LABEL = {
 ROWS = (
     ("abs_error_m", "Absolute error [m]"),
     ("rel_error_m", "Relative error [m]"),
-    ("perturbation_n", "Perturbation, estimated [N]"),
+    ("perturbation_n", "Perturbation, estimated, expected torque 'posture' (default) [N]"),
+    ("perturbation_recorded_n", "Perturbation, estimated, expected torque 'recorded' (paper: f_dyn + tau_rec) [N]"),
     ("applied_n", "Perturbation, applied [N]"),
+    ("hand_distance_error_m", "Hands' distance minus the desired [m]"),
+    ("rel_rot_error_rad", "Relative orientation error [rad]"),
     ("tracking_abs_max_m", "Tracking, absolute, no push [m]"),
     ("tracking_rel_max_m", "Tracking, relative, no push [m]"),
     ("compliance_m_per_n", "Compliance [m/N]"),
 )
+#: The rows the paper's Table I has.
+PAPER_ROWS = (
+    ("abs_error_m", "Absolute error [m]"),
+    ("rel_error_m", "Relative error [m]"),
+    ("perturbation_n", "Perturbation, estimated from joint torques [N]"),
+)
+#: The expected-torque mode of the Table's second estimate row (the default's is the first).
+OTHER_EXPECTED_TORQUE: ExpectedTorque = "recorded"
+#: Fig. 7's second phase (the paper's 23-25 s): the other arm pushed with tau_vft off, at this
+#: multiple of the first push ("a twice higher perturbation"), this long after the first push ends [s].
+PHASE2_FORCE_FACTOR = 2.0
+PHASE2_GAP_S = 2.0
 
 
 def _fmt(value: Any) -> str:
@@ -51,13 +70,17 @@ def _fmt(value: Any) -> str:
     return f"{value:.4f}" if abs(value) >= 1e-3 else f"{value:.2e}"
 
 
-def table_markdown(results: dict[str, dict[str, Any]], push: PushProfile, load_kg: float) -> str:
+def table_markdown(
+    results: dict[str, dict[str, Any]], push: PushProfile, load_kg: float, notes: list[str] | None = None
+) -> str:
     head = "| | " + " | ".join(VARIANT_LABEL[v] for v in results) + " |"
     lines = [
         f"# Table I, reproduced (push: {push.peak_n:g} N on the {push.arm} TCP along {push.direction}, "
         f"{push.duration_s:g} s bump from t = {push.start_s:g} s; load {load_kg:g} kg per arm)",
         "",
-        "Ours (simulation):",
+        "Ours (simulation). The estimate is shown under both expected torques: 'posture' (the default)",
+        "re-expresses the learned load torque at the actual posture; 'recorded' is the paper's literal",
+        "f_dyn + tau_rec (its row comes from a second run in that mode, which also drives tau_vft).",
         "",
         head,
         "|---" * (len(results) + 1) + "|",
@@ -65,9 +88,10 @@ def table_markdown(results: dict[str, dict[str, Any]], push: PushProfile, load_k
     for key, label in ROWS:
         lines.append(f"| {label} | " + " | ".join(_fmt(results[v].get(key)) for v in results) + " |")
     lines += ["", "The paper (two real LWR-4s, pushed by hand):", "", head, "|---" * (len(results) + 1) + "|"]
-    for key, label in ROWS[:3]:
+    for key, label in PAPER_ROWS:
         cells = [_fmt(PAPER_TABLE_I.get(v, {}).get(key)) if v in PAPER_TABLE_I else "" for v in results]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", *(notes or [])]
     lines.append("")
     return "\n".join(lines)
 
@@ -107,31 +131,128 @@ def _error_figure(out: Path, name: str, title: str, episode: Episode, push: Push
     return path
 
 
-def write_figures(out: Path, episodes: dict[str, Episode], free: dict[str, Episode], push: PushProfile) -> list[Path]:
+def phase2_push(push: PushProfile, task_s: float) -> PushProfile | None:
+    """Fig. 7's second phase: the other arm, PHASE2_FORCE_FACTOR times the force, after the first push.
+
+    None when it does not fit into the task after the first push.
+    """
+    start_s = push.start_s + push.duration_s + PHASE2_GAP_S
+    if start_s + push.duration_s > task_s:
+        return None
+    other = ARMS[1 - ARMS.index(push.arm)]
+    return replace(push, arm=other, peak_n=PHASE2_FORCE_FACTOR * push.peak_n, start_s=start_s)
+
+
+def _fig7(out: Path, entire: Episode, push: PushProfile, phase2: tuple[Episode, PushProfile] | None) -> Path:
+    """Fig. 7: the entire controller pushed; and, as in the paper's 23-25 s, the other arm pushed without tau_vft.
+
+    The second phase is a second run of the same task (tau_vft off, every other term on); both runs are
+    drawn whole on the task's time axis.
+    """
+    fig, axes = plt.subplots(3, 1, figsize=(6.4, 6.2), sharex=True)
+    runs: list[tuple[Episode, PushProfile, str]] = [(entire, push, f"entire, {push.arm} pushed")]
+    if phase2 is not None:
+        runs.append((phase2[0], phase2[1], f"tau_vft off, {phase2[1].arm} pushed"))
+    for ep, p, label in runs:
+        i = ARMS.index(p.arm)
+        axes[0].plot(ep.t_s, np.linalg.norm(ep.e_task[:, 0:3], axis=1) * 1000, label=label)
+        axes[1].plot(ep.t_s, np.linalg.norm(ep.e_task[:, 6:9], axis=1) * 1000, label=label)
+        line = axes[2].plot(ep.t_s, np.linalg.norm(ep.wrench_est[:, i, :3], axis=1), label=f"estimated, {label}")
+        axes[2].plot(
+            ep.t_s,
+            np.linalg.norm(ep.push_n[:, i], axis=1),
+            "--",
+            lw=1,
+            color=line[0].get_color(),
+            label=f"applied, {p.arm}",
+        )
+    axes[0].set_ylabel("|e_abs| [mm]")
+    axes[1].set_ylabel("|e_rel| [mm]")
+    axes[2].set_ylabel("force [N]")
+    axes[2].set_xlabel("t [s]")
+    axes[0].legend(fontsize=7, loc="upper left")
+    axes[2].legend(fontsize=6, loc="upper left")
+    title = "Fig. 7: entire controller, perturbed"
+    if phase2 is not None:
+        title += f"; then {phase2[1].peak_n:g} N on the {phase2[1].arm} arm with tau_vft off (2nd run)"
+    axes[0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    path = out / "fig7_entire_push.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def fig8_joints(episode: Episode, arm: str) -> tuple[int, int]:
+    """The paper's joint (the first of the arm) and the arm's joint with the largest mean |tau_rec|."""
+    n_arm = episode.tau_terms.shape[2] // 2
+    first = ARMS.index(arm) * n_arm
+    tau_rec = np.abs(episode.tau_terms[:, TAU_TERM_NAMES.index("tau_rec"), first : first + n_arm]).mean(axis=0)
+    return first, first + int(np.argmax(tau_rec))
+
+
+def vft_cancelled_fraction(episode: Episode, arm: str, k: int) -> float:
+    """How much of tau_vft tau_biman cancels on an arm at tick k: -<tau_biman, tau_vft> / |tau_vft|^2 [-]."""
+    n_arm = episode.tau_terms.shape[2] // 2
+    sl = slice(ARMS.index(arm) * n_arm, (ARMS.index(arm) + 1) * n_arm)
+    biman = episode.tau_terms[k, TAU_TERM_NAMES.index("tau_biman"), sl]
+    vft = episode.tau_terms[k, TAU_TERM_NAMES.index("tau_vft"), sl]
+    return float(-(biman @ vft) / (vft @ vft)) if vft @ vft > 0.0 else 0.0
+
+
+def _fig8(out: Path, ep: Episode, push: PushProfile, joint_names: tuple[str, ...]) -> Path:
+    """Fig. 8 in the paper's sign convention, on the paper's joint and on one where tau_rec is not zero."""
+    other = ARMS[1 - ARMS.index(push.arm)]
+    joints = fig8_joints(ep, other)
+    fig, axes = plt.subplots(len(joints), 1, figsize=(6.4, 2.6 * len(joints) + 0.6), sharex=True)
+    # the paper writes tau_ff = tau_rec + tau_biman - tau_vfc; the code adds its tau_vft (its sensor
+    # sign), so the paper's tau_vfc is minus the code's tau_vft
+    curves = (
+        ("tau_rec", 1.0, "tau_rec"),
+        ("tau_biman", 1.0, "tau_biman"),
+        ("tau_vft", -1.0, "tau_vfc (paper's sign: -tau_vft of the code)"),
+        ("tau_ff", 1.0, "tau_ff = tau_rec + tau_biman - tau_vfc"),
+    )
+    for ax, j in zip(axes, joints, strict=True):
+        for name, sign, label in curves:
+            ax.plot(
+                ep.t_s,
+                sign * ep.tau_terms[:, TAU_TERM_NAMES.index(name), j],
+                label=label,
+                lw=2 if name == "tau_ff" else 1,
+            )
+        ax.set_ylabel(f"{joint_names[j]} torque [Nm]")
+        ax.legend(fontsize=6, loc="best")
+    axes[0].set_title(
+        f"Fig. 8: feed-forward torque of the {other} arm ({push.arm} pushed, entire), in the paper's sign",
+        fontsize=9,
+    )
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    path = out / "fig8_feedforward_split.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_figures(
+    out: Path,
+    episodes: dict[str, Episode],
+    free: dict[str, Episode],
+    push: PushProfile,
+    phase2: tuple[Episode, PushProfile] | None = None,
+    joint_names: tuple[str, ...] | None = None,
+) -> list[Path]:
     paths = [
         _error_figure(out, "fig3_rec_no_push.png", "Fig. 3: tau_ff = tau_rec, no perturbation", free["rec"], None, 2),
         _error_figure(out, "fig4_rec_push.png", "Fig. 4: tau_ff = tau_rec, perturbed", episodes["rec"], push, 2),
     ]
-    for number, variant in ((5, "biman"), (6, "vft"), (7, "entire")):
+    for number, variant in ((5, "biman"), (6, "vft")):
         title = f"Fig. {number}: {VARIANT_LABEL[variant]}, perturbed"
         paths.append(_error_figure(out, f"fig{number}_{variant}_push.png", title, episodes[variant], push, 3))
-
-    # Fig. 8: the feed-forward torque of the first joint of the arm that was *not* pushed
-    other = 1 - ARMS.index(push.arm)
-    n_arm = episodes["entire"].tau_terms.shape[2] // 2
-    j = other * n_arm
-    ep = episodes["entire"]
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    for idx, name in enumerate(("tau_rec", "tau_biman", "tau_vft", "tau_ff")):
-        ax.plot(ep.t_s, ep.tau_terms[:, idx, j], label=name, lw=2 if name == "tau_ff" else 1)
-    ax.set_title(f"Fig. 8: feed-forward torque, {ARMS[other]} arm joint 1 (entire)", fontsize=10)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("torque [Nm]")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    paths.append(out / "fig8_feedforward_split.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_fig7(out, episodes["entire"], push, phase2))
+    n_q = episodes["entire"].tau_terms.shape[2]
+    paths.append(_fig8(out, episodes["entire"], push, joint_names or tuple(f"joint {j + 1}" for j in range(n_q))))
     return paths
 
 
@@ -149,13 +270,38 @@ def write_table(
     robot, cmp, _ = load_or_learn(load_kg, redundant, folder=data)
     reference = reference_from_cmp(robot, cmp)
     config = config or ControllerConfig()
+    other_mode = replace(config, expected_torque=OTHER_EXPECTED_TORQUE)
     results: dict[str, dict[str, Any]] = {}
     pushed: dict[str, Episode] = {}
     free: dict[str, Episode] = {}
     for variant in tqdm(VARIANT_ORDER, desc="variants", unit="variant"):
         results[variant], pushed[variant], free[variant] = run_experiment(robot, cmp, variant, push, config, reference)
+        recorded, _, _ = run_experiment(robot, cmp, variant, push, other_mode, reference)
+        results[variant]["perturbation_recorded_n"] = recorded["perturbation_n"]
+        results[variant]["estimate_error_recorded_n"] = recorded.get("estimate_error_n")
+    notes = []
+    phase2 = phase2_push(push, cmp.duration_s)
+    phase2_run: tuple[Episode, PushProfile] | None = None
+    if phase2 is None:
+        log.info("Fig. 7's second phase does not fit into the %.1f s task after this push: left out", cmp.duration_s)
+    else:
+        m2, ep2, _ = run_experiment(robot, cmp, "biman", phase2, config, reference)
+        phase2_run = (ep2, phase2)
+        m1 = results["entire"]
+        notes.append(
+            f"Fig. 7, second phase ({phase2.peak_n:g} N on the {phase2.arm} arm from t = {phase2.start_s:g} s, "
+            f"tau_vft off): absolute error {m2['abs_error_m']:.4f} m, {m2['compliance_m_per_n'] * 1e3:.2f} mm/N, "
+            f"against {m1['compliance_m_per_n'] * 1e3:.2f} mm/N with tau_vft in the first phase."
+        )
+    entire = pushed["entire"]
+    k = int(np.argmax(np.linalg.norm(entire.push_n[:, ARMS.index(push.arm)], axis=1)))
+    other = ARMS[1 - ARMS.index(push.arm)]
+    notes.append(
+        f"Fig. 8: at the maximum perturbation, tau_biman cancels {vft_cancelled_fraction(entire, other, k):.0%} "
+        f"of tau_vft on the {other} arm (-<tau_biman, tau_vft> / |tau_vft|^2 over its joints)."
+    )
     md = out / "table1.md"
-    md.write_text(table_markdown(results, push, load_kg))
+    md.write_text(table_markdown(results, push, load_kg, notes))
     csv_path = out / "table1.csv"
     keys = sorted({k for r in results.values() for k in r})
     with csv_path.open("w", newline="") as f:
@@ -165,4 +311,5 @@ def write_table(
             writer.writerow({"source": "ours", **results[variant]})
         for variant, row in PAPER_TABLE_I.items():
             writer.writerow({"source": "paper", "variant": variant, **row})
-    return [md, csv_path, *write_figures(out, pushed, free, push)]
+    figures = write_figures(out, pushed, free, push, phase2_run, tuple(robot.joint_names))
+    return [md, csv_path, *figures]
