@@ -202,8 +202,12 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
     For a small rotation it is the rotation vector that turns R into R_d, in R's parent frame.
     Computed as vee(M - M^T) / 2 with M = R_d R^T, since sum_i r_i x d_i = vee(sum_i d_i r_i^T - r_i d_i^T).
     """
-    M = matmul(R_d, R.T)
-    return 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    e = np.zeros(3)
+    for k in range(3):  # M[i, j] = R_d[i, k] R[j, k]: the three differences without forming M
+        e[0] += 0.5 * (R_d[2, k] * R[1, k] - R_d[1, k] * R[2, k])
+        e[1] += 0.5 * (R_d[0, k] * R[2, k] - R_d[2, k] * R[0, k])
+        e[2] += 0.5 * (R_d[1, k] * R[0, k] - R_d[0, k] * R[1, k])
+    return e
 
 
 @njit(cache=True)

@@ -140,7 +140,7 @@ class Plant:
         self._sensor_z = _as_slice(np.array([m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]))
         self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
         self._warning_counts = self.data.warning.number  # a view: MjData's arrays live as long as it does
-        self._warned = 0
+        self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
         self._pushing = False
@@ -161,7 +161,7 @@ class Plant:
         self.clear_pushes()
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        self._warned = int(self._warning_counts.sum())
+        self._warned = self._warning_counts.tobytes()
         # at rest the sensors read the static torques (gravity of links and load)
         self._tau_filtered = None
         self._tau_last = self._sensed(self.data.qfrc_bias[self._dof_adr].copy())
@@ -231,7 +231,7 @@ class Plant:
         mujoco.mj_step(self.model, d)
         # MuJoCo warns (and resets the state) on a non-finite or huge command, velocity, position or
         # acceleration; this plant has no contacts, so any warning at all is a fault
-        warned = int(self._warning_counts.sum())
+        warned = self._warning_counts.tobytes()  # comparing bytes is the cheapest test for any change
         if warned != self._warned:
             self._warned = warned
             raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")
