@@ -119,11 +119,6 @@ def _as_slice(index: np.ndarray) -> slice | np.ndarray:
     return index
 
 
-def push_wrench_at_com(force_world_n: np.ndarray, point_world_m: np.ndarray, com_world_m: np.ndarray) -> np.ndarray:
-    """The ``xfrc_applied`` row (force, torque about the body's centre of mass) for a force at a point."""
-    return np.concatenate((force_world_n, cross3(point_world_m - com_world_m, force_world_n)))
-
-
 class Plant:
     """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time with ``mj_step``."""
 
@@ -183,17 +178,22 @@ class Plant:
         Non-finite forces are refused; forces above MAX_PUSH_N are refused too (the caller clamps).
         """
         i = ARMS.index(check_arm(arm))
-        f = np.asarray(force_world_n, dtype=float)
-        if f.shape != (3,) or not np.isfinite(f).all():
+        try:
+            fx, fy, fz = (float(v) for v in force_world_n)  # plain floats: this runs every tick of a push
+        except (TypeError, ValueError):
+            raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}") from None
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
-        norm = float(np.linalg.norm(f))
+        norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        p = np.zeros(3) if point_local_m is None else np.asarray(point_local_m, dtype=float)
-        if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
-            raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
-        self._push[i, :3] = f
-        self._push[i, 3:] = p
+        if point_local_m is None:
+            self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+        else:
+            p = np.asarray(point_local_m, dtype=float)
+            if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
+                raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
+            self._push[i] = (fx, fy, fz, *p.tolist())
         self._pushing = bool(self._push[:, :3].any())
 
     def clear_pushes(self) -> None:
@@ -206,15 +206,18 @@ class Plant:
         return self._push[ARMS.index(check_arm(arm)), :3].copy()
 
     def _apply_pushes(self) -> None:
-        """Write the pushes into ``xfrc_applied`` at the bodies' current placement."""
+        """Write the pushes into ``xfrc_applied`` (force, and its moment about the body's centre of mass),
+        at the bodies' current placement: an external force on the link, which the joint sensors feel."""
         d = self.data
         for body, push in zip(self._flange_bodies, self._push, strict=True):
             f = push[:3]
+            row = d.xfrc_applied[body]
             if not f.any():
-                d.xfrc_applied[body] = 0.0
+                row[:] = 0.0
                 continue
-            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:]
-            d.xfrc_applied[body] = push_wrench_at_com(f, point, d.xipos[body])
+            point = d.xpos[body] if not push[3:].any() else d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:]
+            row[:3] = f
+            row[3:] = cross3(point - d.xipos[body], f)
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:

@@ -57,20 +57,29 @@ def test_a_known_static_push_is_recovered_from_the_joint_torques(robot: Robot, a
 
 
 def test_an_off_tcp_push_applies_its_moment(robot: Robot) -> None:
-    # Independent: mj_applyFT maps a force at a point to generalized forces on its own.
+    # Independent: pinocchio's Jacobian of the point where the force acts (the controller's model has
+    # the same arms): J_p^T f is the generalized force MuJoCo makes of the body force.
+    import pinocchio as pin
+
     plant = Plant(robot)
     m, d = plant.model, plant.data
     force, point_local = np.array([3.0, 5.0, -4.0]), np.array([0.02, -0.05, 0.1])
+    plant.set_push("right", force, point_local)
     mujoco.mj_forward(m, d)
     base = d.qfrc_smooth.copy()
-    plant.set_push("right", force, point_local)
     plant._apply_pushes()
     mujoco.mj_forward(m, d)
-    body = robot.flange_body_id["right"]
-    point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ point_local
-    expected = np.zeros(m.nv)
-    mujoco.mj_applyFT(m, d, force, np.zeros(3), point, body, expected)
-    np.testing.assert_allclose(d.qfrc_smooth - base, expected, atol=1e-9)
+    model = pin.Model(robot.pin_model)  # a copy: the robot's own model stays as it is
+    frame = model.frames[robot.tcp_frame_id["right"]]
+    point_frame = model.addFrame(
+        pin.Frame("push_point", frame.parentJoint, frame.parentFrame, pin.SE3(np.eye(3), point_local), pin.OP_FRAME)
+    )
+    data = model.createData()
+    pin.computeJointJacobians(model, data, d.qpos.copy())
+    pin.updateFramePlacements(model, data)
+    J = pin.getFrameJacobian(model, data, point_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+    np.testing.assert_allclose(d.qfrc_smooth - base, J.T @ force, atol=1e-9)
+    assert np.abs((d.qfrc_smooth - base)[robot.arm_slice("left")]).max() < 1e-12
 
 
 def test_sensor_equals_mujocos_inverse_dynamics_of_the_motion(robot: Robot, rng: np.random.Generator) -> None:

@@ -88,7 +88,7 @@ class Gains:
     K_q_nm_per_rad: float = _gain(25.0, 5.0, 200.0, 1.0, "K_q [Nm/rad]")
     damping_ratio: float = _gain(0.7, 0.3, 2.0, 0.05, "joint damping ratio [-]")
     K_abs_pos_n_per_m: float = _gain(20.0, 0.0, 500.0, 1.0, "K_abs position [N/m]")
-    K_abs_rot_nm_per_rad: float = _gain(1.0, 0.0, 100.0, 0.5, "K_abs rotation [Nm/rad]")
+    K_abs_rot_nm_per_rad: float = _gain(1.0, 0.0, 50.0, 0.5, "K_abs rotation [Nm/rad]")
     K_rel_pos_n_per_m: float = _gain(2000.0, 0.0, 5000.0, 10.0, "K_rel position [N/m]")
     K_rel_rot_nm_per_rad: float = _gain(0.0, 0.0, 100.0, 0.5, "K_rel rotation [Nm/rad]")
     D_abs_pos_ns_per_m: float = _gain(10.0, 0.0, 200.0, 1.0, "D_abs position [N s/m]")
