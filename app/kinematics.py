@@ -182,10 +182,10 @@ def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     """Eqs. j_abs, j_rel, bi-man_diff_kin: J = [J_abs; J_rel] = [[J_1/2, J_2/2], [-J_1, J_2]], (12, 2 n_arm)."""
     n = J_1.shape[1]
     J = np.empty((12, 2 * n))
-    J[:6, :n] = 0.5 * J_1
-    J[:6, n:] = 0.5 * J_2
-    J[6:, :n] = -J_1
-    J[6:, n:] = J_2
+    for i in range(6):
+        for j in range(n):
+            J[i, j], J[i, n + j] = 0.5 * J_1[i, j], 0.5 * J_2[i, j]
+            J[6 + i, j], J[6 + i, n + j] = -J_1[i, j], J_2[i, j]
     return J
 
 

@@ -235,12 +235,12 @@ def filtered_acceleration(state: np.ndarray, qd: np.ndarray, alpha: float, dt_s:
     state (1 + 2 n_q,): [has a previous sample, qd of that sample (n_q), the estimate (n_q)].
     """
     n = qd.shape[0]
-    qd_prev, qdd = state[1 : 1 + n], state[1 + n :]
-    if state[0] != 0.0:
-        qdd += alpha * ((qd - qd_prev) / dt_s - qdd)
-    qd_prev[:] = qd
+    for j in range(n):
+        if state[0] != 0.0:
+            state[1 + n + j] += alpha * ((qd[j] - state[1 + j]) / dt_s - state[1 + n + j])
+        state[1 + j] = qd[j]
     state[0] = 1.0
-    return qdd.copy()
+    return state[1 + n :].copy()
 
 
 @structref.register
