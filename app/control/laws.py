@@ -49,6 +49,8 @@ if TYPE_CHECKING:
 #: The translations' codes inside the compiled tick (their index in VFT_TRANSLATIONS).
 FORCE = VFT_TRANSLATIONS.index("force")
 DISPLACEMENT = VFT_TRANSLATIONS.index("displacement")
+#: Magnitudes below this are set to zero in the filter state [rad/s^2] (far below any resolution).
+SUBNORMAL_GUARD = 1e-200
 #: Bounds of the posture-compensated translation (see displacement_translation).
 DISPLACEMENT_SIGMA_MIN_M = 0.1
 DISPLACEMENT_GAIN_MAX = 2.0
@@ -237,7 +239,10 @@ def filtered_acceleration(state: np.ndarray, qd: np.ndarray, alpha: float, dt_s:
     n = qd.shape[0]
     for j in range(n):
         if state[0] != 0.0:
-            state[1 + n + j] += alpha * ((qd[j] - state[1 + j]) / dt_s - state[1 + n + j])
+            qdd = state[1 + n + j] + alpha * ((qd[j] - state[1 + j]) / dt_s - state[1 + n + j])
+            # a joint at rest makes the estimate decay geometrically into subnormal numbers, whose
+            # arithmetic costs the processor about a hundred times more: below this it is zero
+            state[1 + n + j] = qdd if abs(qdd) > SUBNORMAL_GUARD else 0.0
         state[1 + j] = qd[j]
     state[0] = 1.0
     return state[1 + n :].copy()
