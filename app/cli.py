@@ -203,21 +203,7 @@ def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     try:
         return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
     except BimanualCmpError as exc:
-        parser.error(str(exc))
-
-
-def writable_folder(path: str, flag: str, parser: argparse.ArgumentParser) -> None:
-    """Create the folder if needed and check that a file can be written there (exit 2 if not)."""
-    from pathlib import Path
-
-    folder = Path(path)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as exc:
-        parser.error(f"{flag} {path}: cannot write there ({exc.strerror or exc})")
+        parser.error(f"--out {args.out}: {exc}")
 
 
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -261,7 +247,15 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
-    writable_folder(args.out, "--out", parser)
+    from pathlib import Path
+
+    from app.cmp.store import writable_folder
+    from app.errors import StorageError
+
+    try:
+        writable_folder(Path(args.out), "output folder")
+    except StorageError as exc:
+        parser.error(f"--out {args.out}: {exc}")
     paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
     if args.grid:
         from app.grid import run_grid

@@ -29,14 +29,22 @@ def data_dir(override: str | os.PathLike[str] | None = None) -> Path:
     Raises:
         StorageError: the folder cannot be created or written.
     """
-    path = Path(override or os.environ.get(DATA_ENV) or DEFAULT_DATA_DIR).expanduser()
+    return writable_folder(Path(override or os.environ.get(DATA_ENV) or DEFAULT_DATA_DIR).expanduser(), "data folder")
+
+
+def writable_folder(path: Path, what: str = "folder") -> Path:
+    """Create the folder if needed and check that a file can be written there.
+
+    Raises:
+        StorageError: it cannot be created or written (the message names it as ``what``).
+    """
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".write-test"
         probe.write_text("ok")
         probe.unlink()
     except OSError as exc:
-        raise StorageError(f"data folder {path.name or path} is not writable: {exc.strerror or exc}") from exc
+        raise StorageError(f"{what} {path.name or path} is not writable: {exc.strerror or exc}") from exc
     return path
 
 
