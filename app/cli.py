@@ -203,7 +203,7 @@ def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     try:
         return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
     except BimanualCmpError as exc:
-        parser.error(f"--out {args.out}: {exc}")
+        parser.error(str(exc))
 
 
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
