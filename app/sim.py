@@ -138,6 +138,7 @@ class Plant:
         self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
+        self._push_on = [(False, False)] * len(ARMS)
         self._pushing = False
         self._pushed = False  # whether xfrc_applied holds a push from the last step
         self._rng = np.random.default_rng(self.sensor.seed)
@@ -187,6 +188,7 @@ class Plant:
         norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
+        p = np.zeros(3)
         if point_local_m is None:
             self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
         else:
@@ -194,10 +196,12 @@ class Plant:
             if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
                 raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
             self._push[i] = (fx, fy, fz, *p.tolist())
-        self._pushing = bool(self._push[:, :3].any())
+        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_local_m is not None and bool(p.any()))
+        self._pushing = any(force_on for force_on, _ in self._push_on)
 
     def clear_pushes(self) -> None:
         self._push[:] = 0.0
+        self._push_on = [(False, False)] * len(ARMS)  # per arm: a force, a point off the flange origin
         self._pushing = False
         self.data.xfrc_applied[:] = 0.0
 
@@ -209,13 +213,13 @@ class Plant:
         """Write the pushes into ``xfrc_applied`` (force, and its moment about the body's centre of mass),
         at the bodies' current placement: an external force on the link, which the joint sensors feel."""
         d = self.data
-        for body, push in zip(self._flange_bodies, self._push, strict=True):
-            f = push[:3]
+        for body, push, (force_on, point_on) in zip(self._flange_bodies, self._push, self._push_on, strict=True):
             row = d.xfrc_applied[body]
-            if not f.any():
+            if not force_on:
                 row[:] = 0.0
                 continue
-            point = d.xpos[body] if not push[3:].any() else d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:]
+            f = push[:3]
+            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:] if point_on else d.xpos[body]
             row[:3] = f
             row[3:] = cross3(point - d.xipos[body], f)
 
