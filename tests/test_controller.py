@@ -197,3 +197,79 @@ def test_displacement_translation_reproduces_the_quasi_static_tcp_displacement(
 def test_unknown_translation_is_refused() -> None:
     with pytest.raises(UnknownNameError, match="displacement"):
         ControllerConfig(vft_translation="copy")  # type: ignore[arg-type]
+
+
+def test_gains_changed_in_flight_take_effect_on_the_next_tick(robot: Robot, short_reference: Reference) -> None:
+    # Independent: the joint impedance K_q (q_d - q) + D_q (qd_d - qd) with D_q = 2 zeta sqrt(K_q M_jj(home)).
+    ref = short_reference
+    t, q, qd, tau_m = _off_reference_state(robot, ref)
+    k = ref.row(t)
+    M_home = np.diag(pin.crba(robot.pin_model, robot.pin_model.createData(), robot.q_home))
+    c = Controller(robot, ref)
+    for K_q, zeta in ((25.0, 0.7), (50.0, 0.3), (120.0, 1.5)):
+        c.set_config(ControllerConfig(gains=Gains().updated(K_q_nm_per_rad=K_q, damping_ratio=zeta)))
+        expected = K_q * (ref.q_d[k] - q) + 2 * zeta * np.sqrt(K_q * M_home) * (ref.qd_d[k] - qd)
+        np.testing.assert_allclose(c.step(t, q, qd, tau_m).tau_impedance, expected, atol=1e-10)
+
+
+def test_step_into_keeps_every_row_and_step_reuses_its_own(robot: Robot, short_reference: Reference) -> None:
+    from app.control import TermsTable
+
+    t, q, qd, tau_m = _off_reference_state(robot, short_reference)
+    c = Controller(robot, short_reference)
+    table = TermsTable.zeros(2, robot.n_q)
+    c.step_into(table, 0, t, q, qd, tau_m)
+    c.step_into(table, 1, t, q + 0.01, qd, tau_m)
+    assert not np.allclose(table.tau_u[0], table.tau_u[1])
+    first = c.step(t, q, qd, tau_m)
+    kept = first.tau_u.copy()
+    second = c.step(t, q + 0.01, qd, tau_m)
+    assert second.tau_u is first.tau_u and not np.allclose(kept, second.tau_u)  # views: copy what must outlive
+
+
+def test_the_reference_velocity_is_the_derivative_of_the_reference_pose(
+    robot: Robot, short_reference: Reference
+) -> None:
+    # Independent: central differences of the tabulated absolute and relative positions in time.
+    ref = short_reference
+    dt = ref.dt_s
+    p_rel_world = np.einsum("nij,nj->ni", ref.R_absd, ref.p_reld_abs)
+    for k in range(200, len(ref.t_s) - 200, 500):
+        np.testing.assert_allclose(ref.v_d[k, 0:3], (ref.p_absd[k + 1] - ref.p_absd[k - 1]) / (2 * dt), atol=2e-5)
+        np.testing.assert_allclose(ref.v_d[k, 6:9], (p_rel_world[k + 1] - p_rel_world[k - 1]) / (2 * dt), atol=2e-5)
+    # and the tabulated pose is the mean and difference of MuJoCo's own TCP sites at q_d
+    data = mujoco.MjData(robot.mj_model)
+    k = len(ref.t_s) // 2
+    data.qpos[:] = ref.q_d[k]
+    mujoco.mj_kinematics(robot.mj_model, data)
+    p_1, p_2 = (data.site_xpos[robot.tcp_site_id[a]] for a in ARMS)
+    np.testing.assert_allclose(ref.p_absd[k], 0.5 * (p_1 + p_2), atol=1e-9)
+    np.testing.assert_allclose(p_rel_world[k], p_2 - p_1, atol=1e-9)
+
+
+def test_a_second_process_loads_the_compiled_law_from_the_cache(short_reference: Reference) -> None:
+    import subprocess
+    import sys
+
+    script = (
+        "import numpy as np\n"
+        "from app.robot import Robot\n"
+        "from app.control import Controller, reference_from_cmp\n"
+        "from app.control.laws import control_tick\n"
+        "from app.learning import LearnConfig, learn_cmp\n"
+        "from app.trajectory import TaskSpec\n"
+        "robot = Robot()\n"
+        "n = robot.n_q\n"
+        "from app.control.reference import build_reference\n"
+        "from app.kinematics import ArmKinematics\n"
+        "t = np.arange(3) * 0.001\n"
+        "q = np.tile(robot.q_home, (3, 1))\n"
+        "ref = build_reference(ArmKinematics(robot), t, q, 0 * q, 0 * q, 0 * q)\n"
+        "Controller(robot, ref).step(0.0, robot.q_home.copy(), np.zeros(n), np.zeros(n))\n"
+        "s = control_tick.stats\n"
+        "print(sum(s.cache_hits.values()), sum(s.cache_misses.values()))\n"
+    )
+    for _ in range(2):  # the first run may compile (a fresh checkout); the second must not
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
+    hits, misses = (int(v) for v in out.stdout.split())
+    assert hits >= 1 and misses == 0, out.stdout
