@@ -16,10 +16,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from tqdm import tqdm
 
-from app.controller import ControllerConfig, ExpectedTorque
-from app.experiment import TAU_TERM_NAMES, Episode, PushProfile, reference_from_cmp, run_experiment
+from app.control import ControllerConfig, reference_from_cmp
+from app.control.config import ExpectedTorque
+from app.experiment import TAU_TERM_NAMES, Episode, run_experiment
 from app.learning import load_or_learn
 from app.robot import ARMS
+from app.sim import PushProfile
 
 log = logging.getLogger(__name__)
 
