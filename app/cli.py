@@ -11,11 +11,12 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from app.control import ControllerConfig
+    from app.family import LoadCMP
 
 from app.control.config import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS
 from app.errors import BimanualCmpError
 from app.robot import DEFAULT_LOAD_KG, MAX_LOAD_KG
-from app.sim import PushProfile
+from app.sim import PushProfile, SensorConfig
 from app.trajectory import TaskSpec
 
 #: The defaults of a scripted push (the paper's experiment).
@@ -75,6 +76,14 @@ def load_kg(text: str) -> float:
     return value
 
 
+def load_list(text: str) -> list[float]:
+    """argparse type: comma-separated loads [kg], e.g. 0.5,1.5,3,4 (each as --load takes it), at least two."""
+    loads = [load_kg(part.strip()) for part in text.split(",")]
+    if len(set(loads)) < 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: a family needs at least two different loads")
+    return loads
+
+
 def add_push_arguments(p: argparse.ArgumentParser) -> None:
     d = PUSH.direction
     p.add_argument("--push-arm", choices=("left", "right"), default=PUSH.arm, help=f"arm to push (default {PUSH.arm})")
@@ -111,9 +120,48 @@ def add_push_arguments(p: argparse.ArgumentParser) -> None:
         "--vft-translation",
         choices=VFT_TRANSLATIONS,
         default=None,
-        help="what tau_vft copies onto the other arm: the estimated force (the paper) or the TCP displacement",
+        help="what tau_vft copies onto the other arm: the estimated force (the paper), the TCP displacement, "
+        "or the displacement of a pure TCP force with the absolute orientation held (aligned)",
     )
     p.add_argument("--k-rel-rot", type=nonnegative_float, default=None, help="relative orientation gain [Nm/rad]")
+    p.add_argument(
+        "--torque-noise",
+        type=nonnegative_float,
+        default=0.0,
+        help="torque sensor noise, std per joint [Nm] (default 0)",
+    )
+    p.add_argument(
+        "--torque-bias", type=finite_float, default=0.0, help="torque sensor bias, per joint [Nm] (default 0)"
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=positive_float,
+        default=None,
+        help="control rate [Hz]: 1000 divided by a whole number, e.g. 500 (the paper's); default every physics tick",
+    )
+
+
+def realism_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[SensorConfig, float | None]:
+    """The torque sensors and the control rate the flags ask for, checked before anything runs."""
+    from app.errors import InputError
+    from app.experiment import control_decimation
+
+    try:
+        sensor = SensorConfig(noise_std_nm=args.torque_noise, bias_nm=args.torque_bias)
+        if args.rate_hz is not None:
+            control_decimation(args.rate_hz, physics_dt_s())
+    except InputError as exc:
+        parser.error(str(exc))
+    return sensor, args.rate_hz
+
+
+def physics_dt_s() -> float:
+    """The plant's time step [s], as the scene model declares it (read without building the robot)."""
+    import mujoco
+
+    from app.robot import SCENE_PATH
+
+    return float(mujoco.MjModel.from_xml_path(str(SCENE_PATH)).opt.timestep)
 
 
 def controller_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ControllerConfig:
@@ -142,6 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("learn", help="learn the CMPs into the data folder")
     p.add_argument(
         "--load", type=load_kg, nargs="+", default=[DEFAULT_LOAD_KG], help=f"loads [kg] (default {DEFAULT_LOAD_KG:g})"
+    )
+    p.add_argument(
+        "--loads",
+        type=load_list,
+        default=None,
+        help="a family of loads, e.g. 0.5,1.5,3,4 [kg]: other loads in their range are then generalized by GPR",
     )
     p.add_argument("--out", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
     p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
@@ -211,7 +265,7 @@ def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     from app.learning import load_or_learn
 
-    for load in args.load:
+    for load in args.loads or args.load:
         with tqdm(total=100, desc=f"learning CMP for {load:.2f} kg", unit="%") as bar:
 
             def progress(k: int, n: int, bar: tqdm = bar) -> None:
@@ -227,15 +281,39 @@ def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+def describe_generalized(load: float, chosen: LoadCMP) -> str:
+    """The line that tells a user a load's CMP was generalized, not learned."""
+    loads = ", ".join(f"{m:g}" for m in chosen.training_loads_kg)
+    return (
+        f"no CMP learned for {load:g} kg: using the CMP generalized by GPR from the CMPs learned for {loads} kg "
+        f"(largest predicted standard deviation of a torque weight: {chosen.torque_std_nm:.3g} Nm)"
+    )
+
+
 def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.experiment import run_experiment
-    from app.learning import load_or_learn
+    from app.family import cmp_for_load
 
     push = push_from_args(args, parser)
     config = controller_config_from_args(args, parser)
-    robot, cmp, _ = load_or_learn(args.load, args.redundant, folder=args.data)
-    result, _, _ = run_experiment(robot, cmp, args.variant, push, config)
-    result.update(load_kg=args.load, redundant=args.redundant, vft_translation=config.vft_translation)
+    sensor, rate_hz = realism_from_args(args, parser)
+    robot, chosen = cmp_for_load(args.load, args.redundant, args.data)
+    if chosen.generalized:
+        print(describe_generalized(args.load, chosen), file=sys.stderr)
+    result, _, _ = run_experiment(robot, chosen.cmp, args.variant, push, config, sensor=sensor, rate_hz=rate_hz)
+    result.update(
+        cmp_source="generalized" if chosen.generalized else "learned",
+        gpr_training_loads_kg=list(chosen.training_loads_kg) if chosen.generalized else None,
+        gpr_torque_std_nm=chosen.torque_std_nm,
+    )
+    result.update(
+        load_kg=args.load,
+        redundant=args.redundant,
+        vft_translation=config.vft_translation,
+        torque_noise_nm=sensor.noise_std_nm,
+        torque_bias_nm=sensor.bias_nm,
+        rate_hz=rate_hz if rate_hz is not None else 1.0 / physics_dt_s(),
+    )
     print_result(result, args.json)
     return 0
 
@@ -247,6 +325,7 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
+    sensor, rate_hz = realism_from_args(args, parser)
     from pathlib import Path
 
     from app.cmp.store import writable_folder
@@ -256,7 +335,7 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         writable_folder(Path(args.out), "output folder")
     except StorageError as exc:
         parser.error(f"--out {args.out}: {exc}")
-    paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
+    paths = write_table(args.out, push, args.load, args.data, config, args.redundant, sensor, rate_hz)
     if args.grid:
         from app.grid import run_grid
 

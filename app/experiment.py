@@ -8,6 +8,7 @@ measured joint torques) plus what only a simulation knows: the true applied forc
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, NamedTuple
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from app.cmp import CMP
 from app.control import Controller, ControllerConfig, Reference, TermsTable, reference_from_cmp, variant_switches
-from app.errors import DivergenceError
+from app.errors import DivergenceError, InputError
 from app.robot import ARMS, Robot
 from app.sim import Plant, PushProfile, SensorConfig
 
@@ -48,15 +49,19 @@ def run_episode(
     push: PushProfile | None = None,
     sensor: SensorConfig | None = None,
     duration_s: float | None = None,
+    rate_hz: float | None = None,
 ) -> Episode:
     """Run the task once with one variant (and optionally a push), recording every tick.
 
     Each tick the controller writes all its terms into one row of a TermsTable; the Episode's arrays
-    are cut from it at the end.
+    are cut from it at the end. With ``rate_hz`` below the physics rate the controller runs every
+    ``control_decimation`` physics ticks and its torques are held in between (a zero-order hold), as
+    the paper's 500 Hz loop drove the LWR-4; the rows in between repeat the last control tick's.
     """
     config = config.with_variant(variant)
-    controller = Controller(robot, reference, config)
     plant = Plant(robot, sensor)
+    decimation = control_decimation(rate_hz, plant.dt_s)
+    controller = Controller(robot, reference, config, dt_s=decimation * plant.dt_s)
     meas = plant.reset(reference.q_d[0])
     n = round((duration_s or reference.duration_s) / plant.dt_s)
     nq = robot.n_q
@@ -75,7 +80,11 @@ def run_episode(
     try:
         for k in range(n):
             t_k = meas.t_s
-            controller.step_into(terms, k, t_k, meas.q, meas.qd, meas.tau_measured)
+            if k % decimation == 0:
+                controller.step_into(terms, k, t_k, meas.q, meas.qd, meas.tau_measured)
+            else:  # the zero-order hold: the last control tick's terms, tau_u among them
+                for column in terms:
+                    column[k] = column[k - 1]
             if push is not None:
                 m = push.magnitude_n(t_k)
                 if m != 0.0 or pushing:  # outside the bump the force stays zero: no call needed
@@ -109,6 +118,21 @@ def run_episode(
         int(terms.saturated[:k].sum()),
         wall,
     )
+
+
+def control_decimation(rate_hz: float | None, physics_dt_s: float) -> int:
+    """Physics ticks per control tick for a control rate [Hz] (None: every tick).
+
+    Raises:
+        InputError: the rate is not the physics rate divided by a whole number.
+    """
+    if rate_hz is None:
+        return 1
+    physics_hz = 1.0 / physics_dt_s
+    ratio = physics_hz / rate_hz if math.isfinite(rate_hz) and rate_hz > 0.0 else math.nan
+    if not (ratio >= 1.0 and abs(ratio - round(ratio)) < 1e-9):
+        raise InputError(f"the control rate must be {physics_hz:g} Hz divided by a whole number, got {rate_hz!r}")
+    return round(ratio)
 
 
 def hand_distance_error(episode: Episode, k: int) -> float:
@@ -192,14 +216,24 @@ def run_experiment(
     push: PushProfile | None,
     config: ControllerConfig | None = None,
     reference: Reference | None = None,
+    sensor: SensorConfig | None = None,
+    rate_hz: float | None = None,
 ) -> tuple[dict[str, Any], Episode, Episode]:
-    """A pushed run and the same run without the push; returns (metrics, pushed, free)."""
+    """A pushed run and the same run without the push; returns (metrics, pushed, free).
+
+    sensor: the torque sensors' noise and bias (app.sim.SensorConfig); rate_hz: the control rate
+    (see run_episode). Both runs use the same sensor noise sequence (its seed).
+    """
     variant_switches(variant)
     config = config or ControllerConfig()
     reference = reference or reference_from_cmp(robot, cmp)
     wall0 = time.perf_counter()
-    free = run_episode(robot, reference, config, variant, None)
-    pushed = free if push is None or push.peak_n == 0.0 else run_episode(robot, reference, config, variant, push)
+    free = run_episode(robot, reference, config, variant, None, sensor, rate_hz=rate_hz)
+    pushed = (
+        free
+        if push is None or push.peak_n == 0.0
+        else run_episode(robot, reference, config, variant, push, sensor, rate_hz=rate_hz)
+    )
     result = metrics(pushed, free, push)
     sim_s = float(pushed.t_s[-1] - pushed.t_s[0] + 0.001) + (0 if pushed is free else float(free.t_s[-1] + 0.001))
     wall = time.perf_counter() - wall0

@@ -21,7 +21,7 @@ from app.control.config import ExpectedTorque
 from app.experiment import TAU_TERM_NAMES, Episode, run_experiment
 from app.learning import load_or_learn
 from app.robot import ARMS
-from app.sim import PushProfile
+from app.sim import PushProfile, SensorConfig
 
 log = logging.getLogger(__name__)
 
@@ -73,12 +73,16 @@ def _fmt(value: Any) -> str:
 
 
 def table_markdown(
-    results: dict[str, dict[str, Any]], push: PushProfile, load_kg: float, notes: list[str] | None = None
+    results: dict[str, dict[str, Any]],
+    push: PushProfile,
+    load_kg: float,
+    notes: list[str] | None = None,
+    setup: str = "",
 ) -> str:
     head = "| | " + " | ".join(VARIANT_LABEL[v] for v in results) + " |"
     lines = [
         f"# Table I, reproduced (push: {push.peak_n:g} N on the {push.arm} TCP along {push.direction}, "
-        f"{push.duration_s:g} s bump from t = {push.start_s:g} s; load {load_kg:g} kg per arm)",
+        f"{push.duration_s:g} s bump from t = {push.start_s:g} s; load {load_kg:g} kg per arm{setup})",
         "",
         "Ours (simulation). The estimate is shown under both expected torques: 'posture' (the default)",
         "re-expresses the learned load torque at the actual posture; 'recorded' is the paper's literal",
@@ -265,8 +269,13 @@ def write_table(
     data: str | None = None,
     config: ControllerConfig | None = None,
     redundant: bool = False,
+    sensor: SensorConfig | None = None,
+    rate_hz: float | None = None,
 ) -> list[Path]:
-    """Run all variants with the push, write Table I (Markdown, CSV) and the figures; return the paths."""
+    """Run all variants with the push, write Table I (Markdown, CSV) and the figures; return the paths.
+
+    sensor, rate_hz: the torque sensors' noise and bias and the control rate (app.experiment.run_episode).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     robot, cmp, _ = load_or_learn(load_kg, redundant, folder=data)
@@ -277,8 +286,9 @@ def write_table(
     pushed: dict[str, Episode] = {}
     free: dict[str, Episode] = {}
     for variant in tqdm(VARIANT_ORDER, desc="variants", unit="variant"):
-        results[variant], pushed[variant], free[variant] = run_experiment(robot, cmp, variant, push, config, reference)
-        recorded, _, _ = run_experiment(robot, cmp, variant, push, other_mode, reference)
+        runs = run_experiment(robot, cmp, variant, push, config, reference, sensor, rate_hz)
+        results[variant], pushed[variant], free[variant] = runs
+        recorded, _, _ = run_experiment(robot, cmp, variant, push, other_mode, reference, sensor, rate_hz)
         results[variant]["perturbation_recorded_n"] = recorded["perturbation_n"]
         results[variant]["estimate_error_recorded_n"] = recorded.get("estimate_error_n")
     notes = []
@@ -287,7 +297,7 @@ def write_table(
     if phase2 is None:
         log.info("Fig. 7's second phase does not fit into the %.1f s task after this push: left out", cmp.duration_s)
     else:
-        m2, ep2, _ = run_experiment(robot, cmp, "biman", phase2, config, reference)
+        m2, ep2, _ = run_experiment(robot, cmp, "biman", phase2, config, reference, sensor, rate_hz)
         phase2_run = (ep2, phase2)
         m1 = results["entire"]
         notes.append(
@@ -303,7 +313,12 @@ def write_table(
         f"of tau_vft on the {other} arm (-<tau_biman, tau_vft> / |tau_vft|^2 over its joints)."
     )
     md = out / "table1.md"
-    md.write_text(table_markdown(results, push, load_kg, notes))
+    setup = ""
+    if sensor is not None and not sensor.ideal:
+        setup += f"; torque sensors: noise {sensor.noise_std_nm:g} Nm, bias {sensor.bias_nm:g} Nm"
+    if rate_hz is not None:
+        setup += f"; control at {rate_hz:g} Hz"
+    md.write_text(table_markdown(results, push, load_kg, notes, setup))
     csv_path = out / "table1.csv"
     keys = sorted({k for r in results.values() for k in r})
     with csv_path.open("w", newline="") as f:

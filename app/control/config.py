@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import numpy as np
 
 from app.errors import InputError, UnknownNameError
 
 ExpectedTorque = Literal["posture", "recorded"]
-VftTranslation = Literal["force", "displacement"]
+VftTranslation = Literal["force", "displacement", "aligned"]
 #: What tau_vft copies onto the other arm (see app.control.laws): the paper's force copy first.
-VFT_TRANSLATIONS: tuple[str, ...] = ("force", "displacement")
+VFT_TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
 #: How the expected joint torque models the load (see app.control.laws.expected_torque).
 EXPECTED_TORQUES: tuple[str, ...] = ("posture", "recorded")
 #: Cut-off of the joint acceleration estimate used in the expected torque [Hz].
@@ -141,7 +141,10 @@ class ControllerConfig:
         expected_torque: "recorded" uses f_dyn + tau_rec as the expected torque (the paper); "posture"
             re-expresses the learned load torque at the actual posture (see laws.expected_load_torque).
         vft_translation: "force" copies the estimated wrench (the paper, eq. vft_final);
-            "displacement" copies the quasi-static TCP displacement instead (laws.displacement_translation).
+            "displacement" copies the quasi-static TCP displacement instead (laws.displacement_translation);
+            "aligned" copies the displacement of the push taken as a pure TCP force and holds the
+            absolute orientation about the axes that swing the relative target, with torques that do not
+            move the TCPs (laws.aligned_translation).
         K_s1: gain of the null-space posture torque of the redundant (7-joint) controller
             (eq. torque_ctrler2) [-]; unused for 6-joint arms.
     """

@@ -5,6 +5,8 @@ The controller sees only what a real robot's controller sees: time, q, qd and me
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -24,7 +26,10 @@ class Controller:
     ``laws.control_tick``.
     """
 
-    def __init__(self, robot: Robot, reference: Reference, config: ControllerConfig | None = None) -> None:
+    def __init__(
+        self, robot: Robot, reference: Reference, config: ControllerConfig | None = None, dt_s: float | None = None
+    ) -> None:
+        """dt_s: the control period [s] (default: the reference's sample interval, one physics step)."""
         self.robot = robot
         self.kin = ArmKinematics(robot)
         self.reference = reference
@@ -33,7 +38,9 @@ class Controller:
         self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
         M = pin.crba(robot.pin_model, robot.pin_model.createData(), robot.q_home)
         self._M_home_diag = np.diag(M).copy()
-        self.dt_s = reference.dt_s
+        self.dt_s = reference.dt_s if dt_s is None else float(dt_s)
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0.0):
+            raise InputError(f"the control period must be a positive time [s], got {dt_s!r}")
         self._accel_state = np.zeros(1 + 2 * robot.n_q)
         self._own = TermsTable.zeros(1, robot.n_q)
         self._own_rows = {s: self._own.row(0)._replace(saturated=s) for s in (False, True)}

@@ -49,11 +49,22 @@ if TYPE_CHECKING:
 #: The translations' codes inside the compiled tick (their index in VFT_TRANSLATIONS).
 FORCE = VFT_TRANSLATIONS.index("force")
 DISPLACEMENT = VFT_TRANSLATIONS.index("displacement")
+ALIGNED = VFT_TRANSLATIONS.index("aligned")
 #: Magnitudes below this are set to zero in the filter state [rad/s^2] (far below any resolution).
 SUBNORMAL_GUARD = 1e-200
 #: Bounds of the posture-compensated translation (see displacement_translation).
 DISPLACEMENT_SIGMA_MIN_M = 0.1
 DISPLACEMENT_GAIN_MAX = 2.0
+#: The aligned translation's hold (see level_torque): its stiffness on the absolute orientation error
+#: [Nm/rad], its damping on the absolute angular velocity [Nm s/rad], and the largest torque it adds to
+#: one arm [Nm].
+ALIGNED_HOLD_NM_PER_RAD = 25.0
+ALIGNED_HOLD_NMS_PER_RAD = 1.0
+ALIGNED_HOLD_TAU_MAX_NM = 10.0
+#: The hold fades out as the smaller of the arms' TCP Jacobians' smallest singular values falls from the
+#: first to the second of these [J units]: near a singular posture of either arm, the hold made the
+#: two-arm translation loop ring (a probe: the Table I push, the right arm near its elbow singularity).
+ALIGNED_HOLD_FADE_SIGMA = (0.15, 0.10)
 
 
 class LawParams(NamedTuple):
@@ -188,6 +199,92 @@ def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.nd
     cap = DISPLACEMENT_GAIN_MAX * np.linalg.norm(matTvec(J_p_to, f_from))
     norm = np.linalg.norm(tau)
     return tau * (cap / norm) if norm > cap else tau
+
+
+@njit(cache=True)
+def tcp_force_estimate(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) -> np.ndarray:
+    """The perturbation taken as a pure force at arm i's TCP: the least-squares f with J_p^T f = dtau_i [N].
+
+    With six joints, eq. virtual_work_inverse solves for a force and a moment from six torques, so any
+    error of the expected torque turns into a moment, and near a singularity into a large force too;
+    a push on the TCP carries no moment, and three unknowns from six torques are far better posed.
+    """
+    return damped_pinv_solve(np.ascontiguousarray(J_i[:3]).T, dtau_i, sigma_min)
+
+
+@njit(cache=True)
+def swing_component(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The part of a rotation vector v that swings the direction r: v without its component along r."""
+    u = r / np.linalg.norm(r)
+    return v - u * (u @ v)
+
+
+@njit(cache=True)
+def singularity_fade(J_1: np.ndarray, J_2: np.ndarray) -> float:
+    """1 away from singular postures, 0 near one of either arm, linear in between (ALIGNED_HOLD_FADE_SIGMA)."""
+    s_min = min(np.linalg.svd(np.ascontiguousarray(J_1))[1][-1], np.linalg.svd(np.ascontiguousarray(J_2))[1][-1])
+    high, low = ALIGNED_HOLD_FADE_SIGMA
+    return min(max((s_min - low) / (high - low), 0.0), 1.0)
+
+
+@njit(cache=True)
+def level_torque(J_i: np.ndarray, m: np.ndarray, sigma_min: float) -> np.ndarray:
+    """The joint torques of a moment m (3,) [Nm] at arm i's TCP that do not move the TCP [Nm].
+
+    J_r^T m, less its part in the range of J_p^T (the position rows): quasi-statically that part is
+    what would displace the TCP, so what is left turns the TCP and leaves its position as soft as it
+    was. At most ALIGNED_HOLD_TAU_MAX_NM in norm.
+    """
+    tau = matTvec(np.ascontiguousarray(J_i[3:]), m)
+    J_p = np.ascontiguousarray(J_i[:3])
+    tau = tau - matTvec(J_p, damped_pinv_solve(J_p.T, tau, sigma_min))
+    norm = np.linalg.norm(tau)
+    return tau * (ALIGNED_HOLD_TAU_MAX_NM / norm) if norm > ALIGNED_HOLD_TAU_MAX_NM else tau
+
+
+@njit(cache=True)
+def aligned_translation(
+    J_1: np.ndarray,
+    J_2: np.ndarray,
+    dtau_1: np.ndarray,
+    dtau_2: np.ndarray,
+    e_abs_rot: np.ndarray,
+    w_abs: np.ndarray,
+    p_reld_world: np.ndarray,
+    sigma_min: float,
+) -> np.ndarray:
+    """The aligned translation: the displacement copy of a pure TCP force, and the pair held level [Nm].
+
+    Two things make the paper's relative error grow under the force copy (README, "the relative-error
+    claim"): equal forces displace differently posed (mirrored) arms differently, and the relative
+    target R_abs p_reld turns with the absolute frame, which K_abs,rot barely holds, while the hands do
+    not. So: (1) each arm's push is estimated as a pure TCP force (tcp_force_estimate) and the other arm
+    is displaced as the pushed one was (displacement_translation); (2) both TCPs are held towards the
+    absolute target orientation by ALIGNED_HOLD_NM_PER_RAD on its error and ALIGNED_HOLD_NMS_PER_RAD on
+    the absolute angular velocity, through torques that do not move the TCPs (level_torque), and only
+    about the axes that swing the relative target (swing_component): a turn about the hands' line moves
+    no target. The hold fades out near a singular posture of either arm (singularity_fade).
+
+    Args:
+        J_1, J_2: the arms' world-aligned TCP Jacobians (6, n_arm).
+        dtau_1, dtau_2: expected minus measured joint torques (n_arm,) [Nm].
+        e_abs_rot: the absolute orientation error (eq. abs_error) [rad]; w_abs: the absolute angular
+            velocity [rad/s]; p_reld_world: the desired relative position R_abs p_reld^abs [m].
+        sigma_min: the damping threshold of the pseudo-inverses (damped_pinv_solve).
+
+    Returns:
+        tau_vft (2 n_arm,).
+    """
+    f_1 = tcp_force_estimate(J_1, dtau_1, sigma_min)
+    f_2 = tcp_force_estimate(J_2, dtau_2, sigma_min)
+    m = swing_component(ALIGNED_HOLD_NM_PER_RAD * e_abs_rot - ALIGNED_HOLD_NMS_PER_RAD * w_abs, p_reld_world)
+    m *= singularity_fade(J_1, J_2)
+    return np.concatenate(
+        (
+            displacement_translation(J_2, J_1, f_2) + level_torque(J_1, m, sigma_min),
+            displacement_translation(J_1, J_2, f_1) + level_torque(J_2, m, sigma_min),
+        )
+    )
 
 
 @njit(cache=True)
@@ -340,6 +437,17 @@ def control_tick(
         tau_vft = np.zeros(2 * n)
     elif par.translation == FORCE:
         tau_vft = virtual_force_translation(J_1, J_2, f_1, f_2)
+    elif par.translation == ALIGNED:
+        tau_vft = aligned_translation(
+            J_1,
+            J_2,
+            np.ascontiguousarray(dtau[:n]),
+            np.ascontiguousarray(dtau[n:]),
+            np.ascontiguousarray(e[3:6]),
+            matvec(np.ascontiguousarray(J[3:6]), qd),
+            matvec(pose.R_abs, ref.p_reld_abs[k]),
+            par.sigma_min,
+        )
     else:
         tau_vft = np.concatenate(
             (displacement_translation(J_2, J_1, f_2[:3]), displacement_translation(J_1, J_2, f_1[:3]))

@@ -1,0 +1,91 @@
+"""CMPs learned over a family of loads, and the CMP for a load in between by GPR (app.cmp.generalize).
+
+``python -m app learn --loads 0.5,1.5,3,4`` stores one learned CMP per load. A command asked for a load
+with no CMP of its own then uses the family: the Gaussian process over the stored CMPs predicts the new
+CMP, and its predicted standard deviation says how sure it is. With fewer than two stored loads, or a
+load outside the family's range (beyond the generalizer's margin), the CMP is learned directly.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import warnings
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from app.cmp import CMP, CMPGeneralizer
+from app.cmp.store import cmp_filename, data_dir, load_stored
+from app.errors import InputError
+from app.learning import load_or_learn
+from app.robot import Robot, RobotConfig
+
+log = logging.getLogger(__name__)
+
+
+class LoadCMP(NamedTuple):
+    """The CMP a command runs with, and where it came from.
+
+    generalized: True when predicted by GPR from the family; training_loads_kg: the family's loads;
+    torque_std_nm: the GPR's largest predicted standard deviation of a torque weight [Nm] (the torque
+    profile is a convex combination of its weights, so no point of it is less sure); path: the stored
+    file, or None for a generalized CMP.
+    """
+
+    cmp: CMP
+    generalized: bool
+    training_loads_kg: tuple[float, ...]
+    torque_std_nm: float | None
+    path: Path | None
+
+
+def stored_loads(folder: str | os.PathLike[str] | None, redundant: bool) -> dict[float, Path]:
+    """The loads [kg] with a stored CMP file in the data folder, and the files."""
+    pattern = re.escape(cmp_filename(0.0, redundant)).replace(re.escape("0.00"), r"(\d+\.\d\d)") + "$"
+    out = {}
+    for path in sorted(data_dir(folder).glob("cmp_*kg.npz")):
+        match = re.match(pattern, path.name)
+        if match:
+            out[float(match.group(1))] = path
+    return out
+
+
+def generalized_cmp(load_kg: float, family: list[CMP]) -> LoadCMP:
+    """The GPR's CMP for a load from CMPs learned at other loads (at least two).
+
+    Raises:
+        InputError: fewer than two CMPs, or the load outside the family's range beyond the margin.
+    """
+    generalizer = CMPGeneralizer().fit(family)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # a slight extrapolation: its std says so
+        cmp = generalizer.predict(load_kg)
+        std = generalizer.predict_std(load_kg)
+    n_tau = cmp.torque_w.size
+    return LoadCMP(cmp, True, generalizer.loads_kg, float(np.max(std[-n_tau:])), None)
+
+
+def cmp_for_load(
+    load_kg: float, redundant: bool = False, folder: str | os.PathLike[str] | None = None
+) -> tuple[Robot, LoadCMP]:
+    """The robot with this load and its CMP: the stored one, else the family's GPR prediction, else learned."""
+    robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
+    path = data_dir(folder) / cmp_filename(load_kg, redundant)
+    stored = load_stored(path, robot)
+    if stored is not None:
+        return robot, LoadCMP(stored, False, (load_kg,), None, path)
+    family = []
+    for other, other_path in stored_loads(folder, redundant).items():
+        cmp = load_stored(other_path, robot)
+        if cmp is not None and not np.isclose(other, load_kg):
+            family.append(cmp)
+    if len(family) >= 2:
+        try:
+            return robot, generalized_cmp(load_kg, family)
+        except InputError as exc:
+            log.info("no generalized CMP for %g kg (%s): learning it", load_kg, exc)
+    _, cmp, path = load_or_learn(load_kg, redundant, folder)
+    return robot, LoadCMP(cmp, False, (load_kg,), None, path)

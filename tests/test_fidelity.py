@@ -1,0 +1,251 @@
+"""Fidelity to the paper: Table I's orderings on the 20 s task, the aligned translation, the metrics and
+figures added for the claims, and the realism options (sensor noise and bias, the 500 Hz loop)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+
+from app.control import ControllerConfig, Reference, reference_from_cmp
+from app.control.laws import level_torque, swing_component, tcp_force_estimate
+from app.errors import InputError
+from app.experiment import Episode, control_decimation, metrics, run_episode
+from app.grid import NO_TRANSLATION, tallies
+from app.kinematics import ArmKinematics
+from app.learning import LearnConfig, learn_cmp
+from app.report import phase2_push, vft_cancelled_fraction
+from app.robot import Robot
+from app.sim import PushProfile, SensorConfig
+
+#: The Table I setup: the 20 s task, pushes of 4 s from t = 7 s; runs end a second after the push.
+EPISODE_S = 12.0
+PUSHES = [
+    PushProfile("left", (0.0, 1.0, 0.0), 20.0, 7.0, 4.0),  # the paper's (and the README's) push
+    PushProfile("right", (0.0, 0.0, -1.0), 20.0, 7.0, 4.0),
+    PushProfile("right", (1.0, -1.0, 1.0), 25.0, 7.0, 4.0),
+]
+VARIANTS = ("rec", "biman", "vft", "entire")
+
+
+@pytest.fixture(scope="module")
+def table_one(robot: Robot) -> Reference:
+    """The CMP of the 20 s task, learned on the plant as in the paper, as the controller's reference."""
+    cmp, _ = learn_cmp(robot, LearnConfig())
+    return reference_from_cmp(robot, cmp)
+
+
+class Runs:
+    """Pushed and free runs on the Table I setup, each run once and shared by the tests."""
+
+    def __init__(self, robot: Robot, reference: Reference) -> None:
+        self.robot, self.reference = robot, reference
+        self._free: dict[tuple[str, str], Episode] = {}
+        self._pushed: dict[tuple[str, str, PushProfile], tuple[dict[str, Any], Episode]] = {}
+
+    def metrics(self, variant: str, push: PushProfile, translation: str = "force") -> tuple[dict[str, Any], Episode]:
+        key = (variant, translation, push)
+        if key not in self._pushed:
+            config = ControllerConfig(vft_translation=translation)  # type: ignore[arg-type]
+            if (variant, translation) not in self._free:
+                self._free[variant, translation] = run_episode(
+                    self.robot, self.reference, config, variant, None, duration_s=EPISODE_S
+                )
+            pushed = run_episode(self.robot, self.reference, config, variant, push, duration_s=EPISODE_S)
+            self._pushed[key] = (metrics(pushed, self._free[variant, translation], push), pushed)
+        return self._pushed[key]
+
+
+@pytest.fixture(scope="module")
+def runs(robot: Robot, table_one: Reference) -> Runs:
+    return Runs(robot, table_one)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("push", PUSHES, ids=lambda p: f"{p.arm}{p.direction}")
+def test_table_one_orderings_hold_on_the_20s_task(runs: Runs, push: PushProfile) -> None:
+    m = {v: runs.metrics(v, push)[0] for v in VARIANTS}
+    assert not any(r["diverged"] for r in m.values())
+    # the symmetric controller keeps the relative task: both far below tau_rec alone
+    assert m["biman"]["rel_error_m"] <= 0.2 * m["rec"]["rel_error_m"]
+    assert m["entire"]["rel_error_m"] <= 0.2 * m["rec"]["rel_error_m"]
+    # the force translation keeps the pair compliant in the absolute task
+    assert m["vft"]["abs_error_m"] >= 1.5 * m["biman"]["abs_error_m"]
+    assert m["entire"]["abs_error_m"] >= 1.5 * m["biman"]["abs_error_m"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("push", PUSHES, ids=lambda p: f"{p.arm}{p.direction}")
+def test_the_aligned_translation_beats_biman_on_the_relative_error(runs: Runs, push: PushProfile) -> None:
+    aligned, _ = runs.metrics("entire", push, "aligned")
+    biman, _ = runs.metrics("biman", push)
+    assert not aligned["diverged"]
+    assert aligned["rel_error_m"] < biman["rel_error_m"]
+    assert aligned["abs_error_m"] >= 1.5 * biman["abs_error_m"]  # and the pair stays soft
+    assert aligned["other_arm_along_push_m"] > 0.5 * aligned["pushed_arm_along_push_m"] > 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("push", PUSHES, ids=lambda p: f"{p.arm}{p.direction}")
+def test_the_estimate_is_within_5_percent_of_the_true_push_in_the_default_mode(runs: Runs, push: PushProfile) -> None:
+    for variant in VARIANTS:
+        m, _ = runs.metrics(variant, push)
+        assert m["applied_n"] == pytest.approx(push.peak_n, rel=1e-3)
+        assert abs(m["perturbation_n"] - m["applied_n"]) <= 0.05 * m["applied_n"], variant
+
+
+@pytest.mark.slow
+def test_hand_distance_error_agrees_with_the_kinematics(runs: Runs, robot: Robot, table_one: Reference) -> None:
+    m, episode = runs.metrics("vft", PUSHES[0])
+    k = int(np.argmax(np.linalg.norm(episode.push_n[:, 0], axis=1)))
+    tcp_1, tcp_2 = ArmKinematics(robot).tcp_states(episode.q[k])
+    desired = np.linalg.norm(table_one.p_reld_abs[table_one.row(float(episode.t_s[k]))])
+    expected = np.linalg.norm(tcp_2.p - tcp_1.p) - desired
+    # the recorded TCPs lag the measured q by one physics tick: a fraction of a millimetre here
+    assert m["hand_distance_error_m"] == pytest.approx(expected, abs=3e-4)
+    # vft keeps the distance far better than its paper's relative error says (the target turns)
+    assert abs(m["hand_distance_error_m"]) < 0.5 * m["rel_error_m"]
+
+
+# -- the aligned translation's parts ---------------------------------------------------------------
+
+
+def test_tcp_force_estimate_recovers_a_pure_force(rng: np.random.Generator) -> None:
+    J = rng.normal(size=(6, 6))
+    F = np.array([3.0, -12.0, 7.5])
+    dtau = J[:3].T @ F
+    assert np.allclose(tcp_force_estimate(J, dtau, 0.02), F, atol=1e-9)
+
+
+def test_level_torque_turns_the_tcp_without_moving_it(rng: np.random.Generator) -> None:
+    J = rng.normal(size=(6, 6))
+    m = np.array([0.0, 0.0, 0.5])
+    tau = level_torque(J, m, 0.02)
+    # under one joint stiffness for every joint the deflection is tau / K_q: no TCP displacement ...
+    assert np.allclose(J[:3] @ tau, 0.0, atol=1e-9)
+    # ... but a turn along the moment
+    assert (J[3:] @ tau) @ m > 0.0
+
+
+def test_swing_component_drops_the_turn_about_the_hands_line() -> None:
+    r = np.array([0.0, -0.4, 0.0])
+    v = np.array([0.1, 0.2, -0.3])
+    s = swing_component(v, r)
+    assert s @ r == pytest.approx(0.0, abs=1e-12)
+    assert np.allclose(s, [0.1, 0.0, -0.3])
+
+
+# -- the report's pieces -----------------------------------------------------------------------------
+
+
+def test_fig7_second_phase_pushes_the_other_arm_twice_as_hard_after_the_first() -> None:
+    first = PushProfile("left", (0.0, 1.0, 0.0), 20.0, 7.0, 4.0)
+    second = phase2_push(first, 20.0)
+    assert second is not None
+    assert second.arm == "right" and second.peak_n == 40.0 and second.start_s >= first.start_s + first.duration_s
+    assert second.start_s + second.duration_s <= 20.0
+    assert phase2_push(PushProfile("left", (0.0, 1.0, 0.0), 20.0, 12.0, 4.0), 20.0) is None
+
+
+def test_the_cancelled_fraction_is_the_projection_of_tau_biman_on_tau_vft() -> None:
+    n_q = 12
+    terms = np.zeros((1, 5, n_q))
+    terms[0, 2, 6:] = [2.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # tau_vft on the right arm
+    terms[0, 1, 6:] = [-1.0, 3.0, 0.0, 0.0, 0.0, 0.0]  # tau_biman: cancels half of it, plus a normal part
+    episode = Episode("entire", np.zeros(1), *(np.zeros((1, 1)),) * 4, terms, *(np.zeros((1, 1)),) * 2, False, 0, 0.0)
+    assert vft_cancelled_fraction(episode, "right", 0) == pytest.approx(0.5)
+    assert vft_cancelled_fraction(episode, "left", 0) == 0.0  # no tau_vft there
+
+
+def _row(translation: str, variant: str, arm: str, rel: float, abs_: float, diverged: bool = False) -> dict[str, Any]:
+    return {
+        "translation": translation,
+        "variant": variant,
+        "arm": arm,
+        "direction": "0,1,0",
+        "peak_n": 20.0,
+        "abs_error_m": abs_,
+        "rel_error_m": rel,
+        "hand_distance_error_m": rel / 2,
+        "estimate_error_n": 0.2,
+        "applied_n": 20.0,
+        "diverged": diverged,
+    }
+
+
+def test_grid_tallies_count_push_by_push_and_leave_diverged_runs_out() -> None:
+    rows = []
+    for arm, rel_entire, diverged in (("left", 0.001, False), ("right", 0.009, True)):
+        rows += [
+            _row(NO_TRANSLATION, "rec", arm, 0.2, 0.05),
+            _row(NO_TRANSLATION, "biman", arm, 0.005, 0.05),
+            _row("force", "vft", arm, 0.2, 0.2),
+            _row("force", "entire", arm, rel_entire, 0.1, diverged),
+        ]
+    text = "\n".join(tallies(rows))
+    assert "rel(entire) < rel(biman) in 1 of 1 pushes" in text
+    assert "abs(entire) >= 1.5 abs(biman) in 1 of 1 pushes" in text
+    assert "diverged, entire: 1 of 2" in text
+
+
+# -- realism: sensor noise and bias, the control rate ---------------------------------------------
+
+
+@pytest.mark.slow
+def test_torque_noise_raises_the_unpushed_tracking_error(robot: Robot, short_reference: Reference) -> None:
+    config = ControllerConfig()
+    quiet = run_episode(robot, short_reference, config, "entire", None, duration_s=3.0)
+    noisy = run_episode(robot, short_reference, config, "entire", None, SensorConfig(noise_std_nm=0.5), 3.0)
+    assert not noisy.diverged
+
+    def track_m(ep: Episode) -> float:
+        return float(np.linalg.norm(ep.e_task[:, 0:3], axis=1).max())
+
+    assert track_m(noisy) > 3.0 * track_m(quiet)
+    assert track_m(noisy) < 0.02  # it still tracks, to centimetres
+
+
+@pytest.mark.slow
+def test_torque_bias_shows_in_the_estimate_at_rest(robot: Robot, short_reference: Reference) -> None:
+    config = ControllerConfig().with_variant("rec")
+    clean = run_episode(robot, short_reference, config, "rec", None, duration_s=0.5)
+    biased = run_episode(robot, short_reference, config, "rec", None, SensorConfig(bias_nm=1.0), 0.5)
+    clean_n = np.linalg.norm(clean.wrench_est[-1, :, :3], axis=1)
+    biased_n = np.linalg.norm(biased.wrench_est[-1, :, :3], axis=1)
+    assert (clean_n < 0.5).all() and (biased_n > 1.0).all()  # a 1 Nm bias per joint reads as newtons
+
+
+@pytest.mark.slow
+def test_a_500_hz_loop_holds_its_torques_and_still_tracks(robot: Robot, short_reference: Reference) -> None:
+    episode = run_episode(robot, short_reference, ControllerConfig(), "entire", None, duration_s=3.0, rate_hz=500.0)
+    assert not episode.diverged
+    tau_u = episode.tau_terms[:, 4]
+    assert np.array_equal(tau_u[1::2], tau_u[0:-1:2])  # each command held for two physics ticks
+    assert not np.array_equal(tau_u[2::2], tau_u[1:-1:2])  # and renewed every second one
+    assert np.linalg.norm(episode.e_task[:, 0:3], axis=1).max() < 3e-3
+
+
+def test_control_decimation_takes_whole_divisions_of_the_physics_rate() -> None:
+    assert control_decimation(None, 0.001) == 1
+    assert control_decimation(500.0, 0.001) == 2
+    assert control_decimation(1000.0, 0.001) == 1
+    for bad in (300.0, 2000.0, 0.0, float("nan")):
+        with pytest.raises(InputError, match="whole number"):
+            control_decimation(bad, 0.001)
+
+
+@pytest.mark.parametrize(
+    "args", [["--rate-hz", "300"], ["--torque-noise", "-1"], ["--torque-noise", "50"], ["--torque-bias", "nan"]]
+)
+def test_bad_realism_flags_exit_2_with_a_message(args: list[str]) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "experiment", "--variant", "entire", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert "error" in proc.stderr
