@@ -224,6 +224,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viser-port", type=port, default=8080)
     p.add_argument("--data", default=None)
     p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+    p.add_argument(
+        "--load",
+        type=load_kg,
+        default=DEFAULT_LOAD_KG,
+        help=f"load per arm [kg] (default {DEFAULT_LOAD_KG:g}); generalized by GPR if not learned (learn --loads)",
+    )
     return parser
 
 
@@ -370,7 +376,7 @@ def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")
-    return serve(args.host, args.port, args.viser_port, args.data, args.redundant)
+    return serve(args.host, args.port, args.viser_port, args.data, args.redundant, args.load)
 
 
 COMMANDS = {

@@ -20,7 +20,7 @@ import numpy as np
 from app.cmp import CMP, CMPGeneralizer
 from app.cmp.store import cmp_filename, data_dir, load_stored
 from app.errors import InputError
-from app.learning import load_or_learn
+from app.learning import Progress, load_or_learn
 from app.robot import Robot, RobotConfig
 
 log = logging.getLogger(__name__)
@@ -69,9 +69,13 @@ def generalized_cmp(load_kg: float, family: list[CMP]) -> LoadCMP:
 
 
 def cmp_for_load(
-    load_kg: float, redundant: bool = False, folder: str | os.PathLike[str] | None = None
+    load_kg: float,
+    redundant: bool = False,
+    folder: str | os.PathLike[str] | None = None,
+    progress: Progress | None = None,
 ) -> tuple[Robot, LoadCMP]:
-    """The robot with this load and its CMP: the stored one, else the family's GPR prediction, else learned."""
+    """The robot with this load and its CMP: the stored one, else the family's GPR prediction, else learned
+    (progress: the learning's, see app.learning.load_or_learn)."""
     robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
     path = data_dir(folder) / cmp_filename(load_kg, redundant)
     stored = load_stored(path, robot)
@@ -87,5 +91,8 @@ def cmp_for_load(
             return robot, generalized_cmp(load_kg, family)
         except InputError as exc:
             log.info("no generalized CMP for %g kg (%s): learning it", load_kg, exc)
-    _, cmp, path = load_or_learn(load_kg, redundant, folder)
+    if progress is None:
+        _, cmp, path = load_or_learn(load_kg, redundant, folder)
+    else:
+        _, cmp, path = load_or_learn(load_kg, redundant, folder, progress)
     return robot, LoadCMP(cmp, False, (load_kg,), None, path)

@@ -3,17 +3,22 @@ figures added for the claims, and the realism options (sensor noise and bias, th
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from app.cmp import CMP
+from app.cmp.store import cmp_filename
 from app.control import ControllerConfig, Reference, reference_from_cmp
 from app.control.laws import level_torque, swing_component, tcp_force_estimate
 from app.errors import InputError
 from app.experiment import Episode, control_decimation, metrics, run_episode
+from app.family import cmp_for_load, stored_loads
 from app.grid import NO_TRANSLATION, tallies
 from app.kinematics import ArmKinematics
 from app.learning import LearnConfig, learn_cmp
@@ -249,3 +254,49 @@ def test_bad_realism_flags_exit_2_with_a_message(args: list[str]) -> None:
     )
     assert proc.returncode == 2, proc.stderr
     assert "error" in proc.stderr
+
+
+# -- GPR where a user meets it --------------------------------------------------------------------
+
+
+def _store_family(robot: Robot, folder: Path, loads: tuple[float, ...]) -> None:
+    """CMPs of a short hold at home whose torque grows with the load, stored as `learn` stores them."""
+    t = np.linspace(0.0, 1.0, 101)
+    q = np.tile(robot.q_home, (len(t), 1))
+    for load in loads:
+        tau = np.tile(load * np.linspace(1.0, 2.0, robot.n_q), (len(t), 1))
+        cmp = CMP.fit(
+            t, q, tau, load_kg=load, model_hash=robot.model_hash, joint_names=robot.joint_names,
+            n_kernels_q=5, n_kernels_tau=5,
+        )  # fmt: skip
+        cmp.save(folder / cmp_filename(load, False))
+
+
+def test_a_load_between_learned_ones_gets_the_generalized_cmp(robot: Robot, tmp_path: Path) -> None:
+    _store_family(robot, tmp_path, (0.5, 1.5, 3.0, 4.0))
+    assert sorted(stored_loads(tmp_path, False)) == [0.5, 1.5, 3.0, 4.0]
+    _, chosen = cmp_for_load(2.2, folder=tmp_path)
+    assert chosen.generalized and chosen.path is None
+    assert chosen.training_loads_kg == (0.5, 1.5, 3.0, 4.0)
+    assert chosen.torque_std_nm is not None and 0.0 <= chosen.torque_std_nm < 0.5
+    # the torque is linear in the load here, so the GP's mean is close to the true 2.2 kg torque
+    table = chosen.cmp.tabulate(0.01)
+    assert np.allclose(table.tau_f[50], 2.2 * np.linspace(1.0, 2.0, robot.n_q), rtol=0.02)
+    # a learned load is used as it is
+    _, exact = cmp_for_load(1.5, folder=tmp_path)
+    assert not exact.generalized and exact.path == tmp_path / cmp_filename(1.5, False)
+
+
+def test_experiment_says_when_it_runs_a_generalized_cmp(robot: Robot, tmp_path: Path) -> None:
+    _store_family(robot, tmp_path, (1.0, 3.0))
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "experiment", "--variant", "rec", "--load", "2.2", "--push-peak", "0",
+         "--json", "--data", str(tmp_path)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["cmp_source"] == "generalized" and out["gpr_training_loads_kg"] == [1.0, 3.0]
+    assert out["gpr_torque_std_nm"] >= 0.0
+    assert "generalized by GPR" in proc.stderr and "standard deviation" in proc.stderr
+    assert not (tmp_path / cmp_filename(2.2, False)).exists()  # nothing learned for 2.2 kg

@@ -88,12 +88,18 @@ def run_session(
     stopping: threading.Event,
     in_process: bool = False,
     redundant: bool = False,
+    load_kg: float = LOAD_KG,
 ) -> None:
-    """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
+    """Load or learn the CMP, then start the live session and publish it in state (background thread).
+
+    A load with no CMP of its own but a learned family around it (``learn --loads``) runs the CMP the
+    GPR predicts (app.family), stored beside the learned ones as ``*_gpr.npz`` for the session process.
+    """
     from tqdm import tqdm
 
+    from app.cli import describe_generalized
     from app.cmp.store import cmp_filename
-    from app.learning import load_or_learn
+    from app.family import cmp_for_load
     from app.server.remote import SessionProcess
     from app.server.session import LiveSession, SessionAPI
 
@@ -107,9 +113,15 @@ def run_session(
 
     state.status = "learning"
     try:
-        if not (folder / cmp_filename(LOAD_KG, redundant)).exists():
-            print("no stored CMP: learning it (a few seconds)...", flush=True)
-        robot, cmp, path = load_or_learn(LOAD_KG, redundant, folder=folder, progress=progress)
+        robot, chosen = cmp_for_load(load_kg, redundant, folder, progress)
+        cmp = chosen.cmp
+        if chosen.path is None:
+            path = folder / cmp_filename(load_kg, redundant).replace(".npz", "_gpr.npz")
+            cmp.save(path)
+            print(describe_generalized(load_kg, chosen), flush=True)
+            state.extra.update(cmp_source="generalized", gpr_torque_std_nm=f"{chosen.torque_std_nm:.3g}")
+        else:
+            path = chosen.path
         if bar:
             bar[0].update(100 - bar[0].n)
             bar[0].close()
@@ -137,7 +149,9 @@ def run_session(
         print(f"error: the live session could not start: {state.error}", file=sys.stderr, flush=True)
 
 
-def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bool = False) -> int:
+def serve(
+    host: str, port: int, viser_port: int, data: str | None, redundant: bool = False, load_kg: float = LOAD_KG
+) -> int:
     """Run the live demo until Ctrl-C; returns the process exit code (2: bad data folder or busy port).
 
     Args:
@@ -146,6 +160,7 @@ def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bo
         viser_port: port of the 3D scene.
         data: the data folder (None: $BIMANUAL_CMP_DATA or ./data).
         redundant: 7-joint arms (E1 unlocked) with the null-space posture task.
+        load_kg: the load per arm [kg] (learned, or generalized from a learned family: run_session).
     """
     from app.cmp.store import data_dir
 
@@ -183,7 +198,7 @@ def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bo
 
     lock, stopping = threading.Lock(), threading.Event()
     worker = threading.Thread(
-        target=run_session, args=(state, folder, lock, stopping, False, redundant), name="learn", daemon=True
+        target=run_session, args=(state, folder, lock, stopping, False, redundant, load_kg), name="learn", daemon=True
     )
     worker.start()
 

@@ -32,7 +32,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app import __version__
 from app.cmp import CMP
-from app.control import VARIANTS, Gains, Switches
+from app.control import VARIANTS, VFT_TRANSLATIONS, Gains, Switches, VftTranslation
 from app.errors import BimanualCmpError, InputError, ModelMismatchError, StorageError, UnknownNameError
 from app.robot import ARMS
 from app.server.runlog import RUN_ID_PATTERN, check_run_id
@@ -177,7 +177,7 @@ class StateResponse(BaseModel):
     safety_stop: bool
     switches: SwitchesModel
     variant: str | None = Field(description="the paper's variant these switches form, if any")
-    vft_translation: str = Field(description="what tau_vft copies: force (the paper) or displacement")
+    vft_translation: str = Field(description=f"what tau_vft copies: one of {', '.join(VFT_TRANSLATIONS)}")
     gains: GainsModel
     recording: str | None = Field(description="id of the run being recorded")
     e_abs_m: float = Field(description="|absolute position error|")
@@ -254,8 +254,8 @@ class SwitchesRequest(RequestModel):
     tau_rec: StrictBool | None = None
     tau_biman: StrictBool | None = None
     tau_vft: StrictBool | None = None
-    vft_translation: Literal["force", "displacement"] | None = Field(
-        None, description="what tau_vft copies: the estimated force (the paper) or the TCP displacement"
+    vft_translation: VftTranslation | None = Field(
+        None, description=f"what tau_vft copies: one of {', '.join(VFT_TRANSLATIONS)} (force: the paper's)"
     )
 
     @model_validator(mode="after")

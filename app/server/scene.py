@@ -40,7 +40,7 @@ import viser
 import viser.transforms as vtf
 from viser import uplot
 
-from app.control import Gains, Switches
+from app.control import VFT_TRANSLATIONS, Gains, Switches
 from app.errors import InputError
 from app.robot import ARMS, Arm, check_arm
 from app.server.session import (
@@ -644,7 +644,7 @@ class SceneServer:
                 box.on_update(self._switch_callback(name))
                 self.gui_switches[name] = box
             self.gui_translation = gui.add_dropdown(
-                "tau_vft copies", ("force", "displacement"), initial_value=snap.vft_translation
+                "tau_vft copies", VFT_TRANSLATIONS, initial_value=snap.vft_translation
             )
 
             @self.gui_translation.on_update
