@@ -156,7 +156,7 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
     The paper's relative error also moves when the absolute frame turns (its target is R_abs p_reld),
     so two more keys there: hand_distance_error_m, |p_2 - p_1| minus the desired distance |p_reld|
     (signed: > 0 the hands are farther apart than desired), and rel_rot_error_rad, the relative
-    orientation error's norm.
+    orientation error's norm; abs_rot_error_rad is the absolute one's, by which the target turns.
     """
     def free_max(rows: slice) -> float | None:
         return float(np.linalg.norm(free.e_task[:, rows], axis=1).max()) if len(free.t_s) else None
@@ -175,6 +175,7 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
             abs_error_m=float(np.linalg.norm(pushed.e_task[k, 0:3])),
             rel_error_m=float(np.linalg.norm(pushed.e_task[k, 6:9])),
             rel_rot_error_rad=float(np.linalg.norm(pushed.e_task[k, 9:12])),
+            abs_rot_error_rad=float(np.linalg.norm(pushed.e_task[k, 3:6])),
             hand_distance_error_m=hand_distance_error(pushed, k),
             perturbation_n=float(np.linalg.norm(pushed.wrench_est[k, :, :3], axis=1).max()),
             applied_n=0.0,
@@ -195,6 +196,7 @@ def metrics(pushed: Episode, free: Episode, push: PushProfile | None) -> dict[st
         abs_error_m=abs_err,
         rel_error_m=rel_err,
         rel_rot_error_rad=rel_rot_err,
+        abs_rot_error_rad=float(np.linalg.norm(pushed.e_task[k, 3:6])),
         hand_distance_error_m=hand_distance_error(pushed, k),
         posture_dev_rad=float(np.linalg.norm(pushed.q[k] - pushed.q_d[k])),
         perturbation_n=float(np.linalg.norm(estimated)),

@@ -48,6 +48,7 @@ ROWS = (
     ("applied_n", "Perturbation, applied [N]"),
     ("hand_distance_error_m", "Hands' distance minus the desired [m]"),
     ("rel_rot_error_rad", "Relative orientation error [rad]"),
+    ("abs_rot_error_rad", "Absolute orientation error (turns the relative target) [rad]"),
     ("tracking_abs_max_m", "Tracking, absolute, no push [m]"),
     ("tracking_rel_max_m", "Tracking, relative, no push [m]"),
     ("compliance_m_per_n", "Compliance [m/N]"),
