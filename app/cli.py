@@ -236,7 +236,7 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from app.server import serve
+    from app.server.app import serve
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")

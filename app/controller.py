@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import warnings
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal, NamedTuple
 
 import numpy as np
@@ -64,9 +64,26 @@ def variant_switches(variant: str) -> Switches:
     return VARIANTS[variant]
 
 
-def _check_gain(name: str, value: float, upper: float) -> None:
-    if not (isinstance(value, int | float) and np.isfinite(value) and 0.0 <= value <= upper):
-        raise InputError(f"{name} must be a finite number in [0, {upper:g}], got {value!r}")
+#: Allowed range of every Gains field (min, max), in its unit. The API and the GUI sliders use these
+#: same ranges. The damping ratio has a floor: a stiff joint impedance without damping oscillates into
+#: the velocity limit (seen: K_q 5000 Nm/rad with zero damping cycled through safety stops).
+GAIN_BOUNDS: dict[str, tuple[float, float]] = {
+    "K_q_nm_per_rad": (5.0, 200.0),
+    "damping_ratio": (0.3, 2.0),
+    "K_abs_pos_n_per_m": (0.0, 500.0),
+    "K_abs_rot_nm_per_rad": (0.0, 50.0),
+    "K_rel_pos_n_per_m": (0.0, 5000.0),
+    "K_rel_rot_nm_per_rad": (0.0, 100.0),
+    "D_abs_pos_ns_per_m": (0.0, 200.0),
+    "D_abs_rot_nms_per_rad": (0.0, 20.0),
+    "D_rel_pos_ns_per_m": (0.0, 400.0),
+    "D_rel_rot_nms_per_rad": (0.0, 20.0),
+}
+
+
+def _check_gain(name: str, value: float, lo: float, hi: float) -> None:
+    if isinstance(value, bool) or not (isinstance(value, int | float) and np.isfinite(value) and lo <= value <= hi):
+        raise InputError(f"{name} must be a finite number in [{lo:g}, {hi:g}], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -90,16 +107,8 @@ class Gains:
     D_rel_rot_nms_per_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_gain("K_q_nm_per_rad", self.K_q_nm_per_rad, 5000.0)
-        _check_gain("damping_ratio", self.damping_ratio, 5.0)
-        _check_gain("K_abs_pos_n_per_m", self.K_abs_pos_n_per_m, 5000.0)
-        _check_gain("K_abs_rot_nm_per_rad", self.K_abs_rot_nm_per_rad, 500.0)
-        _check_gain("K_rel_pos_n_per_m", self.K_rel_pos_n_per_m, 5000.0)
-        _check_gain("K_rel_rot_nm_per_rad", self.K_rel_rot_nm_per_rad, 500.0)
-        _check_gain("D_abs_pos_ns_per_m", self.D_abs_pos_ns_per_m, 1000.0)
-        _check_gain("D_abs_rot_nms_per_rad", self.D_abs_rot_nms_per_rad, 100.0)
-        _check_gain("D_rel_pos_ns_per_m", self.D_rel_pos_ns_per_m, 1000.0)
-        _check_gain("D_rel_rot_nms_per_rad", self.D_rel_rot_nms_per_rad, 100.0)
+        for f in fields(self):
+            _check_gain(f.name, getattr(self, f.name), *GAIN_BOUNDS[f.name])
 
     def K_task(self) -> np.ndarray:
         """The 12 diagonal task stiffnesses [N/m, Nm/rad]: abs pos, abs rot, rel pos, rel rot."""
@@ -148,7 +157,7 @@ class ControllerConfig:
             raise UnknownNameError("expected_torque", self.expected_torque, ("posture", "recorded"))
         if self.vft_translation not in VFT_TRANSLATIONS:
             raise UnknownNameError("vft_translation", self.vft_translation, VFT_TRANSLATIONS)
-        _check_gain("K_s1", self.K_s1, 10.0)
+        _check_gain("K_s1", self.K_s1, 0.0, 10.0)
 
     def with_variant(self, variant: str) -> ControllerConfig:
         return replace(self, switches=variant_switches(variant))

@@ -236,7 +236,7 @@ def test_gains_partial_update_and_validation(server: Server) -> None:
     assert r.json()["gains"] == {**before, "K_abs_pos_n_per_m": 30.0}
     assert c.get("/api/state").json()["gains"]["K_abs_pos_n_per_m"] == 30.0
     bad = c.post("/api/gains", json={"K_rel_pos_n_per_m": 1e7})
-    assert bad.status_code == 400 and "K_rel_pos_n_per_m" in bad.json()["detail"]
+    assert bad.status_code == 422 and "K_rel_pos_n_per_m" in bad.json()["detail"]  # the schema has the limits
     assert c.post("/api/gains", json={}).status_code == 400
     r = c.post("/api/gains", json={"K_abs_pos_n_per_m": before["K_abs_pos_n_per_m"]})
     assert r.json()["gains"] == before
@@ -272,7 +272,7 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     t0 = time.monotonic()
     assert c.get("/api/metrics").json()["recording"] == run_id
     time.sleep(1.0)
-    stop = c.post("/api/runs/stop")
+    stop = c.post("/api/runs/stop", json={"run_id": run_id})
     wall_s = time.monotonic() - t0
     assert stop.status_code == 200 and stop.json()["run_id"] == run_id and not stop.json()["recording"]
     meta = c.get(f"/api/runs/{run_id}").json()
@@ -293,7 +293,8 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     dt = np.diff(values[:, columns.index("t_s")])
     assert np.allclose(dt, decimation * 1e-3, atol=1e-4)  # consecutive, decimated ticks
     assert np.all(values[:, columns.index("tau_vft_on")] == 1.0)
-    assert c.post("/api/runs/stop").json() == {"run_id": None, "recording": False, "meta": None}
+    again = c.post("/api/runs/stop", json={"run_id": run_id})  # stopping a finished run: its metadata
+    assert again.status_code == 200 and not again.json()["recording"] and again.json()["meta"]["rows"] == meta["rows"]
 
 
 def test_cmps_listing_detail_and_trajectory(server: Server) -> None:
@@ -359,9 +360,21 @@ BAD_REQUESTS: list[tuple[str, str, str | None, set[int]]] = [
     ("POST", "/api/switches", '{"tau_vft": "off"}', {422}),
     ("POST", "/api/switches", '{"variant": "nope"}', {422}),
     ("POST", "/api/switches", '{"variant": "rec", "tau_vft": true}', {422}),
-    ("POST", "/api/gains", '{"K_q_nm_per_rad": -1}', {400}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": -1}', {422}),
     ("POST", "/api/gains", '{"K_q_nm_per_rad": NaN}', {422}),
-    ("POST", "/api/gains", '{"K_q_nm_per_rad": 1e308}', {400}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 1e308}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": true}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": "25"}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 0}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 5000}', {422}),
+    ("POST", "/api/gains", '{"damping_ratio": 0}', {422}),
+    ("POST", "/api/push", '{"peak_n": "20"}', {422}),
+    ("POST", "/api/push", '{"peak_n": true}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": true}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": "10"}', {422}),
+    ("POST", "/api/runs/stop", "{}", {422}),
+    ("POST", "/api/runs/stop", '{"run_id": "not-a-run"}', {422}),
+    ("POST", "/api/runs/stop", '{"run_id": "run-20000101-000000-abcdef"}', {404}),
     ("POST", "/api/gains", '{"unknown_gain": 1}', {422}),
     ("POST", "/api/control", '{"action": "explode"}', {422}),
     ("POST", "/api/runs/start", '{"decimation": 0}', {422}),

@@ -17,8 +17,9 @@ from serving import serve_command
 
 from app.errors import DivergenceError
 from app.loadtest import free_port
+from app.server.protocol import SetHandleForce
 from app.server.runlog import RunStore
-from app.server.session import LiveSession, SetHandleForce, log_columns
+from app.server.session import LiveSession, log_columns
 from app.server.state import ServerState
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,7 +46,7 @@ def test_a_diverging_simulation_is_caught_reset_and_logged(session: LiveSession,
 
     monkeypatch.setattr(session.plant, "step", failing_step)
     session.tick()
-    assert any(e["kind"] == "divergence" for e in session.events)
+    assert any(e.kind == "divergence" for e in session.events_after(0))
     assert session.plant.t_s == 0.0  # reset to the start of the task
     np.testing.assert_allclose(session.plant.measure().q, session.reference.q_d[0], atol=1e-12)
     assert session.snapshot().sim_t_s == 0.0  # and the readers see it at once
@@ -59,8 +60,8 @@ def test_bad_commands_are_reported_and_the_loop_goes_on(session: LiveSession) ->
     session.submit(SetHandleForce("c", "middle", (1.0, 0.0, 0.0)))
     for _ in range(5):
         session.tick()
-    errors = [e for e in session.events if e["kind"] == "command_error"]
-    assert len(errors) == 2 and "finite" in errors[0]["message"] and "arm" in errors[1]["message"]
+    errors = [e for e in session.events_after(0) if e.kind == "command_error"]
+    assert len(errors) == 2 and "finite" in errors[0].message and "arm" in errors[1].message
     assert not session.plant.push_force_n("left").any()
     session.submit(SetHandleForce("c", "left", (1e6, 0.0, 0.0)))  # huge: clamped, not refused
     session.tick()
@@ -75,13 +76,13 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
     session.start()
     time.sleep(0.2)
     tcp = session.snapshot().tcp_m[0]
-    scene._on_handle_update(11, "left", tcp + np.array([0.0, 0.1, 0.0]))
+    scene.handles.on_update(11, "left", tcp + np.array([0.0, 0.1, 0.0]))
     deadline = time.monotonic() + 1.0
     while not session.snapshot().applied_n[0].any() and time.monotonic() < deadline:
         time.sleep(0.002)
     assert np.linalg.norm(session.snapshot().applied_n[0]) > 5.0
     t0 = time.monotonic()
-    scene._on_client_disconnect(11)
+    scene.handles.on_disconnect(11)
     while session.snapshot().applied_n[0].any():
         assert time.monotonic() - t0 < 0.1, "the force outlived the client by 100 ms"
         time.sleep(0.001)
@@ -115,7 +116,8 @@ def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:
         if proc.poll() is None:
             proc.kill()
     store = RunStore(data / "runs")
-    runs = store.list()
+    runs, broken = store.listing()
+    assert broken == []
     assert len(runs) == 1
     rows = list(csv.reader(io.StringIO(store.complete_csv_bytes(runs[0]["run_id"]).decode())))
     from app.robot import Robot

@@ -23,24 +23,13 @@ from app.experiment import reference_from_cmp
 from app.learning import load_or_learn
 from app.loadtest import free_port
 from app.robot import Robot
+from app.server.protocol import Command, SetGains, SetHandleForce, SetSwitches
 from app.server.runlog import RunStore
-from app.server.scene import (
-    HANDLE_STIFFNESS_N_PER_M,
-    USER_EDIT_HOLD_S,
-    SceneServer,
-    client_name,
-    force_arrow_points,
-    handle_spring_force,
-)
-from app.server.session import (
-    MAX_HANDLE_FORCE_N,
-    SNAPSHOT_EVERY_TICKS,
-    Command,
-    LiveSession,
-    SetGains,
-    SetHandleForce,
-    SetSwitches,
-)
+from app.server.scene import SceneServer
+from app.server.scene.gui import USER_EDIT_HOLD_S
+from app.server.scene.handles import HANDLE_STIFFNESS_N_PER_M, client_name, handle_spring_force
+from app.server.scene.meshes import force_arrow_points
+from app.server.session import MAX_HANDLE_FORCE_N, SNAPSHOT_EVERY_TICKS, LiveSession
 from app.server.state import ServerState
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -76,9 +65,9 @@ def sent(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> list[Command]
     log: list[Command] = []
     original = session.submit
 
-    def record(command: Command) -> None:
+    def record(command: Command) -> int:
         log.append(command)
-        original(command)
+        return original(command)
 
     monkeypatch.setattr(session, "submit", record)
     return log
@@ -131,7 +120,7 @@ def test_drag_pushes_that_arm_with_the_spring_force_and_release_removes_it(
     handle = tcp + np.array([0.05, -0.02, 0.03])
     expected = HANDLE_STIFFNESS_N_PER_M * (handle - tcp)
 
-    scene._on_handle_update(7, "right", handle)
+    scene.handles.on_update(7, "right", handle)
 
     (cmd,) = handle_commands(sent)
     assert (cmd.client, cmd.arm) == (client_name(7), "right") == ("viser-7", "right")
@@ -141,7 +130,7 @@ def test_drag_pushes_that_arm_with_the_spring_force_and_release_removes_it(
     np.testing.assert_allclose(session.plant.push_force_n("right"), expected, atol=1e-9)
     np.testing.assert_allclose(session.plant.push_force_n("left"), np.zeros(3))
 
-    scene._on_handle_release(7, "right")
+    scene.handles.on_release(7, "right")
     assert handle_commands(sent)[-1] == SetHandleForce("viser-7", "right", None)
     session.tick()
     np.testing.assert_allclose(session.plant.push_force_n("right"), np.zeros(3))
@@ -150,7 +139,7 @@ def test_drag_pushes_that_arm_with_the_spring_force_and_release_removes_it(
 def test_far_drag_is_clamped_by_the_session(session: LiveSession, state: ServerState, sent: list[Command]) -> None:
     scene = SceneServer(state, "127.0.0.1", 0)
     tcp = session.snapshot().tcp_m[0].copy()
-    scene._on_handle_update(1, "left", tcp + np.array([1.0, 0.0, 0.0]))  # 200 N asked
+    scene.handles.on_update(1, "left", tcp + np.array([1.0, 0.0, 0.0]))  # 200 N asked
     (cmd,) = handle_commands(sent)
     assert cmd.force_n is not None
     np.testing.assert_allclose(cmd.force_n, [HANDLE_STIFFNESS_N_PER_M, 0.0, 0.0], atol=1e-9)
@@ -163,18 +152,18 @@ def test_disconnect_releases_only_that_client(session: LiveSession, state: Serve
     scene = SceneServer(state, "127.0.0.1", 0)
     tcp = session.snapshot().tcp_m.copy()
     up = np.array([0.0, 0.0, 0.05])  # 10 N each at k = 200 N/m
-    scene._on_handle_update(3, "left", tcp[0] + up)
-    scene._on_handle_update(3, "right", tcp[1] + up)
-    scene._on_handle_update(4, "left", tcp[0] + up)
+    scene.handles.on_update(3, "left", tcp[0] + up)
+    scene.handles.on_update(3, "right", tcp[1] + up)
+    scene.handles.on_update(4, "left", tcp[0] + up)
     session.tick()
     np.testing.assert_allclose(session.plant.push_force_n("left"), [0.0, 0.0, 20.0], atol=1e-9)
     np.testing.assert_allclose(session.plant.push_force_n("right"), [0.0, 0.0, 10.0], atol=1e-9)
 
-    scene._on_client_disconnect(3)
+    scene.handles.on_disconnect(3)
     session.tick()
     np.testing.assert_allclose(session.plant.push_force_n("left"), [0.0, 0.0, 10.0], atol=1e-9)
     np.testing.assert_allclose(session.plant.push_force_n("right"), np.zeros(3))
-    scene._on_client_disconnect(4)
+    scene.handles.on_disconnect(4)
     session.tick()
     np.testing.assert_allclose(session.plant.push_force_n("left"), np.zeros(3))
 
@@ -184,18 +173,18 @@ def test_held_handle_is_re_evaluated_against_the_moving_tcp(
 ) -> None:
     scene = SceneServer(state, "127.0.0.1", 0)
     handle = session.snapshot().tcp_m[1] + np.array([0.0, 0.1, 0.0])
-    scene._on_handle_update(5, "right", handle)
+    scene.handles.on_update(5, "right", handle)
     for _ in range(20 * SNAPSHOT_EVERY_TICKS):  # the arm follows the pull
         session.tick()
     snap = session.snapshot()
-    scene._refresh_drags(snap)
+    scene.handles.refresh(snap)
     cmd = handle_commands(sent)[-1]
     assert cmd.force_n is not None
     np.testing.assert_allclose(cmd.force_n, HANDLE_STIFFNESS_N_PER_M * (handle - snap.tcp_m[1]), atol=1e-9)
     first = handle_commands(sent)[0].force_n
     assert first is not None and not np.allclose(cmd.force_n, first, atol=1e-3)  # the TCP did move
-    scene._on_handle_release(5, "right")
-    scene._refresh_drags(snap)  # nothing is re-sent after the release
+    scene.handles.on_release(5, "right")
+    scene.handles.refresh(snap)  # nothing is re-sent after the release
     assert handle_commands(sent)[-1].force_n is None
 
 
@@ -221,22 +210,23 @@ def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
         assert scene.start() == port
         assert state.viser_port == port
         time.sleep(0.1)
-        assert not scene.built and scene.body_frames == {}  # status only while learning
+        assert not scene.built and scene.nodes.body_frames == {}  # status only while learning
 
         state.session, state.status = session, "running"
         assert scene.wait_built(5.0)
         model = session.robot.mj_model
         with_geoms = {model.body(int(b)).name for b in model.geom_bodyid if b != 0}
-        assert with_geoms == set(scene.body_frames)
-        assert {"left/link4", "right/payload"} <= set(scene.body_frames)
-        for name, frame in scene.body_frames.items():
+        assert with_geoms == set(scene.nodes.body_frames)
+        assert {"left/link4", "right/payload"} <= set(scene.nodes.body_frames)
+        for name, frame in scene.nodes.body_frames.items():
             assert frame.name == f"/robot/{name}"
 
         for _ in range(300):  # the update thread follows the snapshots
             session.tick()
         snap = session.snapshot()
         b = model.body("left/link7").id
-        assert wait_until(lambda: np.allclose(scene.body_frames["left/link7"].position, snap.body_pos[b], atol=1e-6))
+        frame = scene.nodes.body_frames["left/link7"]
+        assert wait_until(lambda: np.allclose(frame.position, snap.body_pos[b], atol=1e-6))
     finally:
         scene.stop()
     assert state.viser_port is None
@@ -250,8 +240,8 @@ def test_gui_callbacks_change_switches_and_gains_on_the_next_tick(
         scene.start()
         before = session.controller.config
         assert before.switches.tau_vft
-        scene.gui_switches["tau_vft"].value = False  # type: ignore[misc]  # fires the callback like a browser edit
-        scene.gui_gains["K_q_nm_per_rad"].value = 60.0  # type: ignore[misc]
+        scene.gui.gui_switches["tau_vft"].value = False  # type: ignore[misc]  # fires the callback like a browser edit
+        scene.gui.gui_gains["K_q_nm_per_rad"].value = 60.0  # type: ignore[misc]
         assert session.controller.config.switches.tau_vft  # nothing changes before the tick
         session.tick()
         after = session.controller.config
@@ -264,11 +254,11 @@ def test_gui_callbacks_change_switches_and_gains_on_the_next_tick(
         session.submit(SetGains(dataclasses.replace(after.gains, K_abs_pos_n_per_m=123.0)))
         for _ in range(SNAPSHOT_EVERY_TICKS + 1):
             session.tick()
-        slider = scene.gui_gains["K_abs_pos_n_per_m"]
+        slider = scene.gui.gui_gains["K_abs_pos_n_per_m"]
         assert wait_until(lambda: slider.value == 123.0, timeout_s=3 * USER_EDIT_HOLD_S + 2.0)
         time.sleep(0.3)
         assert sum(isinstance(c, SetGains | SetSwitches) for c in sent) == n_sent + 1  # only the API's
-        assert scene.gui_switches["tau_vft"].value is False
+        assert scene.gui.gui_switches["tau_vft"].value is False
     finally:
         scene.stop()
 
@@ -278,27 +268,22 @@ def test_joint_dropdown_sets_the_history_joint(session: LiveSession, state: Serv
     try:
         scene.start()
         name = session.robot.joint_names[3]
-        scene.gui_joint.value = name  # type: ignore[misc]
-        assert session.history_joint == 3
+        scene.gui.gui_joint.value = name  # type: ignore[misc]
+        for _ in range(SNAPSHOT_EVERY_TICKS + 1):
+            session.tick()
+        assert session.snapshot().history_joint == 3
     finally:
         scene.stop()
 
 
 def test_translation_dropdown_and_api_field_select_the_force_translation(robot, short_cmp, short_reference, tmp_path):  # type: ignore[no-untyped-def]
-    from pathlib import Path
-
-    from app.server.runlog import RunStore
-    from app.server.scene import SceneServer
-    from app.server.session import LiveSession
-    from app.server.state import ServerState
-
     session = LiveSession(robot, short_cmp[0], RunStore(tmp_path / "runs"), reference=short_reference)
     state = ServerState(data_dir=Path(tmp_path), runs=session.runs, session=session, status="running")
     scene = SceneServer(state, "127.0.0.1", 0)
     assert session.snapshot().vft_translation == "force"
-    assert scene._on_translation_changed("displacement") == "displacement"
+    assert scene.gui.on_translation_changed("displacement") == "displacement"
     for _ in range(17):  # the next snapshot (every 16 ticks) carries it
         session.tick()
     assert session.controller.config.vft_translation == "displacement"
     assert session.snapshot().vft_translation == "displacement"
-    assert scene._on_translation_changed("teleport") is None  # unknown names are not sent
+    assert scene.gui.on_translation_changed("teleport") is None  # unknown names are not sent

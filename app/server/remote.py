@@ -1,81 +1,160 @@
-"""The live session in a process of its own, behind the same interface as LiveSession.
+"""The live session in a supervised process of its own, behind the same interface as LiveSession.
 
 In one process the 1 kHz loop shares Python's interpreter lock with the web threads (uvicorn, viser's
-serialisation for every browser), and under load it falls behind. Here the loop runs in a child process
-(one core of its own); this proxy in the server process forwards commands through a queue and keeps
-the latest snapshot, loop timing, events and history that the child publishes at the scene rate.
+serialisation for every browser), and under load it falls behind. Here the loop runs in a child process;
+this proxy in the server process forwards numbered commands through a queue and keeps the latest
+snapshot, loop timing, events, command results and history that the child publishes at the scene rate.
 Readers (the API, the scene) use it exactly like a LiveSession.
+
+Supervision: one thread of the server spawns the child, reads what it publishes and watches it. If the
+child dies (or stops ticking for :data:`HUNG_S`), it is killed if need be and started again, with its
+CMP loaded from the file again; an event says so and a recording it had open is marked interrupted.
+At most :data:`MAX_RESTARTS` restarts within :data:`RESTART_WINDOW_S`; beyond that the loop stays down
+and health says why.
+
+The child never outlives the server: the kernel sends it SIGTERM when the supervising thread dies
+(``PR_SET_PDEATHSIG``; SIGKILL of the server included), it also checks its parent pid at every
+publication, and it never waits on its output pipe (``cancel_join_thread``, ``put_nowait``), so a full
+pipe nobody reads cannot keep it alive.
 """
 
 from __future__ import annotations
 
-import collections
 import contextlib
+import ctypes
+import ctypes.util
+import logging
 import multiprocessing as mp
+import os
 import queue
+import signal
 import threading
 import time
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from app.errors import InputError
 from app.robot import Robot, RobotConfig
-from app.server.runlog import RunStore
-from app.server.session import Command, SequencedSender, Snapshot, metrics_of
+from app.server.protocol import (
+    Command,
+    CommandResult,
+    Event,
+    LoopHealth,
+    Published,
+    SequencedSender,
+    Snapshot,
+    StopLoop,
+    loop_health,
+)
+from app.server.runlog import RunLimits, RunStore
+from app.server.session import EventLog, ResultLog, metrics_of
 
 PUBLISH_S = 1.0 / 60.0
 HISTORY_EVERY = 6  # publications (10 Hz)
+#: A child that published nothing for this long after it ran is killed and restarted [s].
+HUNG_S = 5.0
+MAX_RESTARTS = 3
+RESTART_WINDOW_S = 60.0
+PR_SET_PDEATHSIG = 1
+
+log = logging.getLogger(__name__)
 
 
-class _Stop:
-    """Tells the child to stop its loop (and close a recording)."""
+class _ParentGone(SystemExit):
+    """Raised in the child by SIGTERM (its parent died, or someone asked it to end)."""
 
 
-class _HistoryJoint:
-    def __init__(self, joint: int) -> None:
-        self.joint = joint
+def _on_sigterm(signum: int, frame: FrameType | None) -> None:
+    raise _ParentGone(0)
 
 
-def _child(cmp_path: str, runs_folder: str, load_kg: float, redundant: bool, commands: Any, out: Any) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """In a child: get SIGTERM when the parent's spawning thread dies; exit now if it is already gone."""
+    libc_name = ctypes.util.find_library("c")
+    if libc_name is not None:
+        libc = ctypes.CDLL(libc_name, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+            log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d); relying on parent polling", ctypes.get_errno())
+    if os.getppid() != parent_pid:  # died before prctl took effect
+        raise _ParentGone(0)
+
+
+def _child(
+    cmp_path: str,
+    runs_folder: str,
+    load_kg: float,
+    redundant: bool,
+    limits: RunLimits,
+    parent_pid: int,
+    commands: Any,
+    out: Any,
+) -> None:
     """The child process: load the CMP, run a LiveSession, publish its state, obey commands."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the server stops us
+    out.cancel_join_thread()  # exiting never waits for the pipe to drain
+    try:
+        die_with_parent(parent_pid)
+        _serve_loop(cmp_path, runs_folder, load_kg, redundant, limits, parent_pid, commands, out)
+    except _ParentGone:
+        pass
+    os._exit(0)  # skip multiprocessing's exit handlers: nothing may block the exit
+
+
+def _serve_loop(
+    cmp_path: str,
+    runs_folder: str,
+    load_kg: float,
+    redundant: bool,
+    limits: RunLimits,
+    parent_pid: int,
+    commands: Any,
+    out: Any,
+) -> None:
     from app.cmp import CMP
     from app.server.session import LiveSession
 
     robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
     cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
-    session = LiveSession(robot, cmp, RunStore(Path(runs_folder)))
+    session = LiveSession(robot, cmp, RunStore(Path(runs_folder), limits), limits=limits)
     session.start()
-    out.put(("ready", None))
-    parent = mp.parent_process()
-    sent_events = 0
+    sent_event = sent_result = 0
     n = 0
+    reason = "stopped"
     try:
         while True:
-            if parent is not None and not parent.is_alive():
-                return  # the server died (even by SIGKILL): do not outlive it
+            if os.getppid() != parent_pid:
+                reason = "the server process died"
+                return
             deadline = time.monotonic() + PUBLISH_S
             while (left := deadline - time.monotonic()) > 0:
                 try:
-                    cmd = commands.get(timeout=left)
+                    item = commands.get(timeout=left)
                 except queue.Empty:
                     break
-                if isinstance(cmd, _Stop):
+                if isinstance(item, StopLoop):
                     return
-                if isinstance(cmd, _HistoryJoint):
-                    session.history_joint = cmd.joint
-                    continue
-                with contextlib.suppress(InputError):
-                    session.submit(cmd)
-            events = list(session.events)
-            new_events = events[sent_events:] if len(events) >= sent_events else events
-            sent_events = len(events)
+                seq, cmd = item
+                with contextlib.suppress(InputError):  # a full queue: answered as refused
+                    session.forward(seq, cmd)
+            events = session.events_after(sent_event)
+            results = session.results.after(sent_result)
             history = session.history() if n % HISTORY_EVERY == 0 else None
-            with contextlib.suppress(queue.Full):
-                out.put_nowait(("state", (session.snapshot(), session.stats.summary(), new_events, history)))
+            message = Published(session.snapshot(), session.stats.summary(), events, results, history)
+            try:
+                out.put_nowait(message)
+            except queue.Full:
+                pass  # nobody reads: the events and results are sent with the next publication
+            else:
+                sent_event = events[-1].seq if events else sent_event
+                sent_result = results[-1].seq if results else sent_result
             n += 1
+    except _ParentGone:
+        reason = "the server process died"
+        raise
     finally:
-        session.stop()
-        out.put(("stopped", None))
+        session.stop(reason)
 
 
 class _Stats:
@@ -83,116 +162,198 @@ class _Stats:
 
     def __init__(self) -> None:
         self.last: dict[str, float] = {}
-        self.ticks = 0
 
     def summary(self) -> dict[str, float]:
         return dict(self.last)
 
 
 class SessionProcess:
-    """A LiveSession running in a child process; same read/submit interface."""
+    """A LiveSession running in a supervised child process; same read/submit interface.
 
-    def __init__(self, robot: Robot, cmp_path: Path, runs: RunStore) -> None:
+    Args:
+        robot: the model (the child builds its own from the same config).
+        cmp_path: the CMP file the child loads (again at every restart).
+        runs: the runs folder (the child writes, this side marks interrupted runs).
+        limits: recording limits passed to the child.
+    """
+
+    def __init__(self, robot: Robot, cmp_path: Path, runs: RunStore, limits: RunLimits | None = None) -> None:
         self.robot = robot
         self.runs = runs
+        self.limits = limits or runs.limits
         self._cmp_path = cmp_path
-        ctx = mp.get_context("spawn")  # no fork of a threaded server
-        self._commands: Any = ctx.Queue(maxsize=10_000)
-        self._out: Any = ctx.Queue(maxsize=120)
-        self._proc = ctx.Process(
-            target=_child,
-            args=(
-                str(cmp_path),
-                str(runs.folder),
-                robot.config.load_kg,
-                robot.config.redundant,
-                self._commands,
-                self._out,
-            ),
-            name="control-loop",
-            daemon=True,
-        )
+        self._ctx = mp.get_context("spawn")  # no fork of a threaded server
         self._snapshot: Snapshot | None = None
         self._history: dict[str, list[Any]] = {}
-        self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=200)
+        self.events = EventLog()
+        self.results = ResultLog()
         self.stats = _Stats()
-        self._history_joint = 0
-        self._sender = SequencedSender(self._commands)
-        self._reader: threading.Thread | None = None
+        self._sender = SequencedSender(None)
+        self._proc: Any = None
+        self._last_publish = 0.0
+        self._supervisor: threading.Thread | None = None
         self._ready = threading.Event()
-        self._stopped = threading.Event()
+        self._stopping = threading.Event()
+        self._restarts: list[float] = []
+        self._failed: str | None = None
+        self._restarting = False
+        self.restart_count = 0
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, timeout_s: float = 120.0) -> None:
-        """Start the child and wait until its loop runs and the first state arrived."""
-        self._proc.start()
-        self._reader = threading.Thread(target=self._read, name="session-reader", daemon=True)
-        self._reader.start()
+        """Start the supervisor (it spawns the child) and wait until the first state arrived."""
+        self._supervisor = threading.Thread(target=self._supervise, name="session-supervisor", daemon=True)
+        self._supervisor.start()
         if not self._ready.wait(timeout_s) or self._snapshot is None:
             self.stop()
             raise RuntimeError(f"the control process did not start within {timeout_s:.0f} s")
 
-    def stop(self) -> None:
-        if self._proc.is_alive():
-            with contextlib.suppress(Exception):
-                self._commands.put(_Stop(), timeout=1.0)
-            self._stopped.wait(10.0)
-            self._proc.join(timeout=10.0)
-            if self._proc.is_alive():
-                self._proc.kill()
+    def stop(self, reason: str = "stopped") -> None:
+        """Stop the child (closing its recording) and the supervisor."""
+        self._stopping.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout=20.0)
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (None before it started)."""
+        return None if self._proc is None else int(self._proc.pid)
 
     @property
     def running(self) -> bool:
-        return self._proc.is_alive() and not self._stopped.is_set()
+        return self.health().ready
 
-    def _read(self) -> None:
-        while True:
+    def health(self) -> LoopHealth:
+        if self._failed is not None:
+            return LoopHealth(False, "failed", self._failed, None)
+        alive = self._proc is not None and self._proc.is_alive()
+        if not alive and self._restarting:
+            return LoopHealth(False, "restarting", "the control loop died and is being restarted", None)
+        last = float(self.stats.last.get("last_tick_monotonic", 0.0))
+        return loop_health(alive, last, time.monotonic())
+
+    # -- supervision -------------------------------------------------------------------------------
+    def _spawn(self) -> tuple[Any, Any, Any]:
+        commands: Any = self._ctx.Queue(maxsize=10_000)
+        out: Any = self._ctx.Queue(maxsize=120)
+        proc = self._ctx.Process(
+            target=_child,
+            args=(
+                str(self._cmp_path),
+                str(self.runs.folder),
+                self.robot.config.load_kg,
+                self.robot.config.redundant,
+                self.limits,
+                os.getpid(),
+                commands,
+                out,
+            ),
+            name="control-loop",
+            daemon=True,
+        )
+        proc.start()
+        self._sender.target = commands
+        return proc, commands, out
+
+    def _supervise(self) -> None:
+        """Spawn, read, watch, restart (the thread the child's PR_SET_PDEATHSIG is tied to)."""
+        while not self._stopping.is_set():
+            proc, commands, out = self._spawn()
+            self._proc = proc
+            self._restarting = False
+            cause = self._read_until_gone(proc, out)
+            if cause is None:  # asked to stop
+                self._shutdown(proc, commands)
+                return
+            self._restarting = True
+            self._after_death(proc, cause)
+            if self._failed is not None:
+                return
+
+    def _read_until_gone(self, proc: Any, out: Any) -> str | None:
+        """Take publications until the child dies or hangs (returns the cause) or we stop (None)."""
+        seen = False
+        while not self._stopping.is_set():
             try:
-                kind, payload = self._out.get(timeout=1.0)
+                message: Published = out.get(timeout=0.1)
             except queue.Empty:
-                if not self._proc.is_alive():
-                    self._stopped.set()
-                    return
+                if not proc.is_alive():
+                    return f"it exited with code {proc.exitcode}"
+                if seen and time.monotonic() - self._last_publish > HUNG_S:
+                    proc.kill()
+                    proc.join(timeout=5.0)
+                    return f"it published nothing for {HUNG_S:g} s and was killed"
                 continue
-            except (EOFError, OSError):
-                self._stopped.set()
-                return
-            if kind == "state":
-                snapshot, loop, events, history = payload
-                self._snapshot = snapshot
-                self.stats.last = loop
-                self.stats.ticks = int(loop.get("ticks", 0))
-                self.events.extend(events)
-                if history is not None:
-                    self._history = history
-                self._ready.set()
-            elif kind == "stopped":
-                self._stopped.set()
-                return
+            except (EOFError, OSError) as exc:
+                return f"its pipe broke ({type(exc).__name__})"
+            seen = True
+            self._take(message)
+        return None
+
+    def _take(self, message: Published) -> None:
+        self._snapshot = message.snapshot
+        self.stats.last = message.loop
+        self._last_publish = time.monotonic()
+        for e in message.events:
+            self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
+        for r in message.results:
+            self.results.add(r)
+        if message.history is not None:
+            self._history = message.history
+        self._ready.set()
+
+    def _after_death(self, proc: Any, cause: str) -> None:
+        snap = self._snapshot
+        sim_t = snap.sim_t_s if snap is not None else 0.0
+        log.warning("the control loop process died: %s", cause)
+        if snap is not None and snap.recording is not None:
+            self.runs.mark_interrupted(snap.recording, f"the control loop process died ({cause})")
+            self.events.add(sim_t, "recording_error", f"{snap.recording} ended: the control loop process died")
+        now = time.monotonic()
+        self._restarts = [t for t in self._restarts if now - t < RESTART_WINDOW_S] + [now]
+        if len(self._restarts) > MAX_RESTARTS:
+            self._failed = (
+                f"the control loop died {len(self._restarts)} times within {RESTART_WINDOW_S:g} s "
+                f"(last: {cause}); it is not restarted again"
+            )
+            self.events.add(sim_t, "loop_failed", self._failed)
+            log.error("%s", self._failed)
+            return
+        self.restart_count += 1
+        self.events.add(sim_t, "loop_restart", f"the control loop died ({cause}); restarting it with its CMP")
+
+    def _shutdown(self, proc: Any, commands: Any) -> None:
+        if proc.is_alive():
+            with contextlib.suppress(queue.Full, OSError, ValueError):
+                commands.put(StopLoop(), timeout=1.0)
+            proc.join(timeout=10.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=5.0)
 
     # -- the LiveSession interface -----------------------------------------------------------------
     def submit(self, command: Command) -> int:
         """Forward a command to the child; returns its sequence number (see LiveSession.submit)."""
+        if self._sender.target is None:
+            raise InputError("the control process is not running")
         return self._sender.send(command)
+
+    def result(self, seq: int) -> CommandResult | None:
+        return self.results.get(seq)
 
     def snapshot(self) -> Snapshot:
         if self._snapshot is None:
             raise RuntimeError("the control process has not published a state yet")
         return self._snapshot
 
+    def events_after(self, seq: int) -> list[Event]:
+        return self.events.after(seq)
+
+    def recent_events(self, n: int) -> list[Event]:
+        return self.events.recent(n)
+
     def history(self) -> dict[str, list[Any]]:
         return self._history
 
     def metrics(self) -> dict[str, Any]:
         return metrics_of(self.snapshot(), self.stats.summary())
-
-    @property
-    def history_joint(self) -> int:
-        return self._history_joint
-
-    @history_joint.setter
-    def history_joint(self, joint: int) -> None:
-        if not 0 <= joint < self.robot.n_q:
-            raise InputError(f"joint index must be in [0, {self.robot.n_q}), got {joint}")
-        self._history_joint = joint
-        self._commands.put_nowait(_HistoryJoint(joint))

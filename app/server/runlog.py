@@ -1,32 +1,78 @@
 """Run logs: every (decimated) tick of a live run, written incrementally as CSV with JSON metadata.
 
-The control loop only hands rows to ``RunRecorder.append`` (a queue put); a writer thread formats
-and appends them to ``<runs>/<run_id>.csv`` and flushes a few times per second, so a killed server
-leaves a readable file that holds everything up to the last flush (at most one partial last line,
-which ``read_rows`` drops). Run ids are generated here and checked against one pattern before any
-path is built from them.
+The control loop only hands rows to ``RunRecorder.append``: a bounded queue, never a blocking call
+(a full queue drops the row and counts it). A writer thread formats and appends them to
+``<runs>/<run_id>.csv`` and flushes a few times per second, so a killed server leaves a readable file
+that holds everything up to the last flush (at most one partial last line, which
+``complete_csv_bytes`` drops). The writer ends the recording by itself on an error (disk full,
+read-only folder) or when a cap (:class:`RunLimits`) is reached; it then sets ``ended`` and the loop
+closes the recording at its next tick. The metadata always tells what happened: ``status``,
+``rows``, ``dropped_rows``, ``bytes``, ``stopped_utc``, ``ended`` and ``error``.
+
+Run ids are generated here and checked against one pattern before any path is built from them.
+:class:`RunStore` keeps an index of the folder (re-read only when the folder changes), lists
+unreadable metadata files as broken instead of failing, and applies the retention limits.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import queue
 import re
 import secrets
+import shutil
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from app.errors import InputError, UnknownNameError
+from app.errors import InputError, StorageError, UnknownNameError
 
 RUN_ID_PATTERN = re.compile(r"^run-\d{8}-\d{6}-[0-9a-f]{6}$")
 FLUSH_S = 0.25
+#: Rows the loop may hand over before the writer takes them (5 s at 1 kHz); beyond, rows are dropped.
+QUEUE_ROWS = 5000
+MIB = 1024 * 1024
+RunStatus = Literal["recording", "stopped", "capped", "error", "interrupted"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunLimits:
+    """Limits of recordings (``serve`` flags set them).
+
+    Attributes:
+        max_bytes: a recording ends by itself when its CSV reaches this size.
+        max_duration_s: ... or after this long [s, wall clock].
+        min_free_bytes: a recording does not start when the data folder has less free space.
+        keep_runs: retention: at most this many runs are kept (the oldest are deleted at a start).
+        keep_bytes: retention: at most this many bytes of runs are kept.
+    """
+
+    max_bytes: int = 200 * MIB
+    max_duration_s: float = 3600.0
+    min_free_bytes: int = 256 * MIB
+    keep_runs: int = 500
+    keep_bytes: int = 5 * 1024 * MIB
+
+    def __post_init__(self) -> None:
+        for name in ("max_bytes", "min_free_bytes", "keep_runs", "keep_bytes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"{name} must be an integer >= 0, got {value!r}")
+        if not (isinstance(self.max_duration_s, int | float) and 0.0 < self.max_duration_s < float("inf")):
+            raise InputError(f"max_duration_s must be a finite time > 0 s, got {self.max_duration_s!r}")
+        if self.keep_runs < 1:
+            raise InputError("keep_runs must be at least 1 (the run being recorded)")
 
 
 def new_run_id() -> str:
@@ -36,16 +82,48 @@ def new_run_id() -> str:
 def check_run_id(run_id: str) -> str:
     """Return run_id if it has the form of our ids (so it is safe in a path), else InputError."""
     if not isinstance(run_id, str) or not RUN_ID_PATTERN.fullmatch(run_id):
-        raise InputError(f"{run_id!r} is not a run id (expected run-YYYYMMDD-HHMMSS-xxxxxx)")
+        raise InputError("not a run id (expected run-YYYYMMDD-HHMMSS-xxxxxx)")
     return run_id
 
 
-class RunStore:
-    """The folder of run logs: list, locate and read them."""
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
-    def __init__(self, folder: Path) -> None:
+
+def reason_of(exc: OSError) -> str:
+    """An OSError without its path (error messages never carry server paths)."""
+    return exc.strerror or type(exc).__name__
+
+
+class BrokenRun(NamedTuple):
+    """A metadata file that cannot be read as a run (listed, never served)."""
+
+    name: str
+    reason: str
+
+
+class _Entry(NamedTuple):
+    mtime_ns: int
+    size: int
+    meta: dict[str, Any] | None
+    problem: str | None
+
+
+class RunStore:
+    """The folder of run logs: list, locate, read, mark and prune them.
+
+    Args:
+        folder: the runs folder (created).
+        limits: the retention limits applied by ``prune``.
+    """
+
+    def __init__(self, folder: Path, limits: RunLimits | None = None) -> None:
         self.folder = folder
+        self.limits = limits or RunLimits()
         self.folder.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._index: dict[str, _Entry] = {}
+        self._folder_mtime_ns = -1
 
     def csv_path(self, run_id: str) -> Path:
         return self.folder / f"{check_run_id(run_id)}.csv"
@@ -53,109 +131,311 @@ class RunStore:
     def meta_path(self, run_id: str) -> Path:
         return self.folder / f"{check_run_id(run_id)}.json"
 
-    def list(self) -> list[dict[str, Any]]:
-        """Metadata of every run, newest first."""
-        runs = []
-        for path in sorted(self.folder.glob("run-*.json"), reverse=True):
-            if not RUN_ID_PATTERN.fullmatch(path.stem):
-                continue
-            try:
-                runs.append(json.loads(path.read_text()))
-            except (OSError, ValueError):
-                continue
-        return runs
+    # -- the index ---------------------------------------------------------------------------------
+    def _refresh(self) -> None:
+        """Bring the index up to date: names only when the folder changed, each file when it changed."""
+        mtime = self.folder.stat().st_mtime_ns
+        if mtime != self._folder_mtime_ns:
+            names = {p.stem for p in self.folder.glob("run-*.json") if RUN_ID_PATTERN.fullmatch(p.stem)}
+            for gone in set(self._index) - names:
+                del self._index[gone]
+            for name in names - set(self._index):
+                self._index[name] = _Entry(-1, -1, None, None)
+            self._folder_mtime_ns = mtime
+        for run_id in list(self._index):
+            self._reload(run_id)
+
+    def _reload(self, run_id: str) -> _Entry | None:
+        path = self.folder / f"{run_id}.json"
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            self._index.pop(run_id, None)
+            return None
+        entry = self._index.get(run_id)
+        if entry is not None and (entry.mtime_ns, entry.size) == (st.st_mtime_ns, st.st_size):
+            return entry
+        try:
+            meta = json.loads(path.read_text())
+            problem = _check_meta(run_id, meta)
+        except OSError as exc:
+            meta, problem = None, f"unreadable: {reason_of(exc)}"
+        except ValueError as exc:
+            meta, problem = None, f"not JSON: {exc}"
+        entry = _Entry(st.st_mtime_ns, st.st_size, meta if problem is None else None, problem)
+        self._index[run_id] = entry
+        return entry
+
+    def listing(self) -> tuple[list[dict[str, Any]], list[BrokenRun]]:
+        """Metadata of every readable run (newest first) and the metadata files that are broken."""
+        with self._lock:
+            self._refresh()
+            runs, broken = [], []
+            for run_id in sorted(self._index, reverse=True):
+                entry = self._index[run_id]
+                if entry.meta is not None:
+                    runs.append(entry.meta)
+                elif entry.problem is not None:
+                    broken.append(BrokenRun(f"{run_id}.json", entry.problem))
+            return runs, broken
 
     def meta(self, run_id: str) -> dict[str, Any]:
-        path = self.meta_path(run_id)
-        if not path.is_file():
-            raise UnknownNameError("run", run_id, [r["run_id"] for r in self.list()][:20])
-        meta: dict[str, Any] = json.loads(path.read_text())
-        return meta
+        """One run's metadata.
+
+        Raises:
+            InputError: not a run id. UnknownNameError: no such run (other runs are not listed).
+            StorageError: its metadata file is broken.
+        """
+        check_run_id(run_id)
+        with self._lock:
+            entry = self._reload(run_id)
+        if entry is None:
+            raise UnknownNameError("run", run_id, ["see GET /api/runs"])
+        if entry.meta is None:
+            raise StorageError(f"the metadata of {run_id} cannot be used: {entry.problem}")
+        return dict(entry.meta)
 
     def complete_csv_bytes(self, run_id: str) -> bytes:
         """The CSV up to its last complete line (a killed writer may leave a partial one)."""
         self.meta(run_id)
-        data = self.csv_path(run_id).read_bytes()
+        try:
+            data = self.csv_path(run_id).read_bytes()
+        except OSError as exc:  # metadata without its CSV (deleted by hand)
+            raise StorageError(f"the log of {run_id} cannot be read: {reason_of(exc)}") from exc
         end = data.rfind(b"\n")
         return data[: end + 1] if end >= 0 else b""
 
+    # -- changes -----------------------------------------------------------------------------------
+    def mark_interrupted(self, run_id: str, reason: str) -> dict[str, Any] | None:
+        """Close the metadata of a run whose process died mid-recording: rows from the CSV, the reason.
+
+        Returns:
+            The metadata written, or None when the run's files cannot be read or written (logged).
+        """
+        path = self.meta_path(run_id)
+        try:
+            meta = json.loads(path.read_text())
+            if not isinstance(meta, dict) or meta.get("stopped_utc"):
+                return None  # broken, or its writer did finish it
+            data = self.csv_path(run_id).read_bytes()
+            rows = max(data.count(b"\n") - 1, 0)  # complete lines minus the header
+            meta.update(
+                status="interrupted", stopped_utc=utc_now(), ended=reason, rows=rows, bytes=data.rfind(b"\n") + 1
+            )
+            write_json_atomic(path, meta)
+        except (OSError, ValueError) as exc:
+            log.warning("could not mark %s as interrupted: %s", run_id, exc)
+            return None
+        return dict(meta)
+
+    def prune(self, keep: str | None = None) -> list[str]:
+        """Delete the oldest runs beyond the retention limits (never ``keep``); returns the ids deleted."""
+        with self._lock:
+            self._refresh()
+            ids = sorted(self._index, reverse=True)  # newest first (ids start with the UTC time)
+        deleted, total = [], 0
+        for n, run_id in enumerate(ids):
+            csv_size = 0
+            with contextlib.suppress(OSError):
+                csv_size = self.csv_path(run_id).stat().st_size
+            total += csv_size
+            if run_id != keep and (n >= self.limits.keep_runs or total > self.limits.keep_bytes):
+                for path in (self.csv_path(run_id), self.meta_path(run_id)):
+                    with contextlib.suppress(FileNotFoundError):
+                        path.unlink()
+                deleted.append(run_id)
+        if deleted:
+            log.info("retention: deleted %d old runs", len(deleted))
+        return deleted
+
+
+def _check_meta(run_id: str, meta: Any) -> str | None:
+    """Why a parsed metadata file cannot be served (None: it can)."""
+    if not isinstance(meta, dict):
+        return "not a JSON object"
+    if meta.get("run_id") != run_id:
+        return "its run_id does not match its file name"
+    types: dict[str, tuple[type, ...]] = {
+        "started_utc": (str,),
+        "stopped_utc": (str, type(None)),
+        "decimation": (int,),
+        "rows": (int,),
+        "dropped_rows": (int,),
+        "note": (str,),
+        "columns": (list,),
+    }
+    for key, allowed in types.items():
+        if key in meta and (isinstance(meta[key], bool) or not isinstance(meta[key], allowed)):
+            return f"field {key!r} has the wrong type"
+    if "columns" in meta and not all(isinstance(c, str) for c in meta["columns"]):
+        return "field 'columns' has the wrong type"
+    return None
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
 
 class RunRecorder:
-    """Writes one run: header and metadata at start, rows from a queue, final metadata at stop."""
+    """Writes one run: header and metadata at start, rows from a bounded queue, final metadata at the end.
 
-    def __init__(self, store: RunStore, columns: Sequence[str], meta: dict[str, Any], decimation: int = 1) -> None:
-        if not isinstance(decimation, int) or not 1 <= decimation <= 1000:
+    Args:
+        store: the runs folder.
+        columns: the CSV header.
+        meta: extra metadata (note, load, model hash).
+        decimation: every how many ticks the loop appends a row (only recorded here).
+        limits: size and duration caps, free space needed to start.
+
+    Raises:
+        InputError: a bad decimation. StorageError: less free space than limits.min_free_bytes.
+        OSError: the files cannot be created.
+    """
+
+    def __init__(
+        self,
+        store: RunStore,
+        columns: Sequence[str],
+        meta: dict[str, Any],
+        decimation: int = 1,
+        limits: RunLimits | None = None,
+    ) -> None:
+        if isinstance(decimation, bool) or not isinstance(decimation, int) or not 1 <= decimation <= 1000:
             raise InputError(f"decimation must be an integer in [1, 1000], got {decimation!r}")
         self.store = store
+        self.limits = limits or store.limits
+        free = shutil.disk_usage(store.folder).free
+        if free < self.limits.min_free_bytes:
+            raise StorageError(
+                f"only {free / MIB:.0f} MiB free in the data folder; a recording needs "
+                f"{self.limits.min_free_bytes / MIB:.0f} MiB"
+            )
         self.run_id = new_run_id()
         self.columns = tuple(columns)
         self.decimation = decimation
         self.rows_written = 0
-        self._queue: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=200_000)
+        self.bytes_written = 0
+        #: Why the writer ended the recording by itself ("write error: ...", "size cap", ...); None while it runs.
+        self.ended: str | None = None
+        self.error: str | None = None
+        self.done = False
+        self._queue: queue.Queue[np.ndarray] = queue.Queue(maxsize=QUEUE_ROWS)
         self._dropped = 0
-        self._meta = {
+        self._stop = threading.Event()
+        self._stop_reason = "stopped"
+        self._meta: dict[str, Any] = {
             "run_id": self.run_id,
-            "started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "status": "recording",
+            "started_utc": utc_now(),
             "stopped_utc": None,
             "decimation": decimation,
             "columns": list(self.columns),
             "rows": 0,
             "dropped_rows": 0,
+            "bytes": 0,
+            "ended": None,
+            "error": None,
+            "max_bytes": self.limits.max_bytes,
+            "max_duration_s": self.limits.max_duration_s,
             **meta,
         }
+        header = ",".join(self.columns) + "\n"
         self._csv = store.csv_path(self.run_id).open("w", buffering=1 << 16)
-        self._csv.write(",".join(self.columns) + "\n")
-        self._csv.flush()
-        self._write_meta()
+        try:
+            self._csv.write(header)
+            self._csv.flush()
+            self.bytes_written = len(header)
+            write_json_atomic(store.meta_path(self.run_id), self._meta)
+        except OSError:
+            with contextlib.suppress(OSError):
+                self._csv.close()
+            raise
+        self._started = time.monotonic()
         self._thread = threading.Thread(target=self._writer, name=f"runlog-{self.run_id}", daemon=True)
         self._thread.start()
 
-    def _write_meta(self) -> None:
-        path = self.store.meta_path(self.run_id)
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(self._meta, indent=1))
-        os.replace(tmp, path)
-
     def append(self, row: np.ndarray) -> None:
-        """Queue one row (called from the control loop: never blocks)."""
+        """Queue one row (called from the control loop: never blocks; a full queue drops the row)."""
         try:
             self._queue.put_nowait(row)
         except queue.Full:
             self._dropped += 1
 
-    def _writer(self) -> None:
-        last_flush = time.monotonic()
-        while True:
-            try:
-                row = self._queue.get(timeout=FLUSH_S)
-            except queue.Empty:
-                row = ...  # type: ignore[assignment]
-            if row is None:
-                break
-            if row is not ...:
-                self._csv.write(",".join(f"{v:.6g}" for v in row) + "\n")
-                self.rows_written += 1
-            if time.monotonic() - last_flush >= FLUSH_S:
-                self._csv.flush()
-                self._meta.update(rows=self.rows_written, dropped_rows=self._dropped)
-                self._write_meta()
-                last_flush = time.monotonic()
-        self._csv.flush()
-        self._csv.close()
-        self._meta.update(
-            rows=self.rows_written,
-            dropped_rows=self._dropped,
-            stopped_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        )
-        self._write_meta()
-
-    def stop(self) -> int:
-        """Ask the writer to finish (never blocks: safe in the control loop); returns the rows queued in all."""
+    def stop(self, reason: str = "stopped") -> int:
+        """Ask the writer to finish (never blocks: safe in the control loop); returns the rows it got in all."""
         total = self.rows_written + self._queue.qsize()
-        self._queue.put(None)
+        self._stop_reason = reason
+        self._stop.set()
         return total
 
     def join(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Wait until the file and its metadata are complete; return the final metadata."""
         self._thread.join(timeout=timeout_s)
         return dict(self._meta)
+
+    # -- the writer thread -------------------------------------------------------------------------
+    def _writer(self) -> None:
+        status: RunStatus = "stopped"
+        try:
+            with contextlib.suppress(OSError):
+                self.store.prune(keep=self.run_id)  # retention, in the background
+            status = self._write_rows()
+        except OSError as exc:
+            self.error = reason_of(exc)
+            status = "error"
+            self.ended = f"write error: {self.error}"
+            log.warning("recording %s ended by a write error: %s", self.run_id, self.error)
+        finally:
+            with contextlib.suppress(OSError):  # the buffer may not fit on a full disk
+                self._csv.close()
+            self._finish(status)
+
+    def _write_rows(self) -> RunStatus:
+        last_flush = time.monotonic()
+        limits = self.limits
+        while True:
+            stopping = self._stop.is_set()
+            try:
+                row = self._queue.get(timeout=0 if stopping else FLUSH_S)
+            except queue.Empty:
+                if stopping:
+                    self._csv.flush()
+                    return "stopped"
+            else:
+                line = ",".join(f"{v:.6g}" for v in row) + "\n"
+                self._csv.write(line)
+                self.rows_written += 1
+                self.bytes_written += len(line)
+            now = time.monotonic()
+            if now - last_flush >= FLUSH_S:
+                self._csv.flush()
+                self._meta.update(rows=self.rows_written, dropped_rows=self._dropped, bytes=self.bytes_written)
+                write_json_atomic(self.store.meta_path(self.run_id), self._meta)
+                last_flush = now
+            if self.bytes_written >= limits.max_bytes:
+                self.ended = f"size cap ({limits.max_bytes} bytes)"
+            elif now - self._started >= limits.max_duration_s:
+                self.ended = f"duration cap ({limits.max_duration_s:g} s)"
+            if self.ended is not None and not stopping:
+                self._csv.flush()
+                return "capped"
+
+    def _finish(self, status: RunStatus) -> None:
+        self._dropped += self._queue.qsize()  # handed over but never written
+        self._meta.update(
+            status=status,
+            rows=self.rows_written,
+            dropped_rows=self._dropped,
+            bytes=self.bytes_written,
+            stopped_utc=utc_now(),
+            ended=self.ended or self._stop_reason,
+            error=self.error,
+        )
+        try:
+            write_json_atomic(self.store.meta_path(self.run_id), self._meta)
+        except OSError as exc:
+            log.warning("the final metadata of %s could not be written: %s", self.run_id, reason_of(exc))
+        self.done = True
+
+

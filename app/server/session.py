@@ -1,20 +1,22 @@
 """The live session: the plant and the full controller at 1 kHz, paced to the wall clock.
 
 One thread steps the simulation. Everything else (the 3D scene, the API) talks to it through
-``submit`` (one command queue, applied at the start of the next tick) and reads ``snapshot`` (an
-immutable copy published at the scene rate) or ``history`` (decimated ring buffers for plots). The
-simulation state is never touched outside the loop thread.
+``submit`` (one command queue, applied at the start of the next tick; see app.server.protocol) and
+reads ``snapshot`` (an immutable copy published at the scene rate), ``history`` (decimated ring
+buffers for plots), ``events_after`` and ``result``. The simulation state is never touched outside
+the loop thread.
 """
 
 from __future__ import annotations
 
 import collections
+import logging
 import queue
 import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, NamedTuple, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -22,17 +24,36 @@ from app.cmp import CMP
 from app.controller import (
     Controller,
     ControllerConfig,
-    Gains,
     Reference,
-    Switches,
-    VftTranslation,
     safety_torque,
 )
-from app.errors import DivergenceError, InputError
+from app.errors import BimanualCmpError, DivergenceError, InputError, StorageError
 from app.experiment import PushProfile, reference_from_cmp
 from app.kinematics import absolute_position, absolute_rotation
 from app.robot import ARMS, Robot, check_arm
-from app.server.runlog import RunRecorder, RunStore
+from app.server.protocol import (
+    Command,
+    CommandResult,
+    Event,
+    LoopHealth,
+    Numbered,
+    Pause,
+    PlayTrajectory,
+    ReleaseClient,
+    Reset,
+    ScriptedPush,
+    SequencedSender,
+    SetGains,
+    SetHandleForce,
+    SetHistoryJoint,
+    SetSwitches,
+    SetTranslation,
+    Snapshot,
+    StartRecording,
+    StopRecording,
+    loop_health,
+)
+from app.server.runlog import RunLimits, RunRecorder, RunStore, reason_of
 from app.sim import MAX_PUSH_N, Plant, SensorConfig
 
 #: Handle forces are clamped to this magnitude [N] before they reach the plant.
@@ -42,108 +63,11 @@ HISTORY_EVERY_TICKS = 20  # 50 Hz
 HISTORY_SECONDS = 20.0
 GIL_SWITCH_INTERVAL_S = 0.0005
 MAX_LAG_S = 0.25  # beyond this the loop stops trying to catch up and re-anchors its clock
+#: Events and command results kept for readers (each numbered, so none is missed while it is kept).
+EVENTS_KEPT = 1000
+RESULTS_KEPT = 1000
 
-
-# -- commands --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SetSwitches:
-    switches: Switches
-
-
-@dataclass(frozen=True)
-class SetGains:
-    gains: Gains
-
-
-@dataclass(frozen=True)
-class SetTranslation:
-    """Which force translation tau_vft uses: "force" (the paper) or "displacement"."""
-
-    vft_translation: VftTranslation
-
-
-@dataclass(frozen=True)
-class SetHandleForce:
-    """A force from a drag handle [N, world]; None releases it. Clamped to MAX_HANDLE_FORCE_N."""
-
-    client: str
-    arm: str
-    force_n: tuple[float, float, float] | None
-
-
-@dataclass(frozen=True)
-class ReleaseClient:
-    client: str
-
-
-@dataclass(frozen=True)
-class ScriptedPush:
-    """A push profile whose start is relative to the moment it is applied."""
-
-    push: PushProfile
-
-
-@dataclass(frozen=True)
-class Pause:
-    paused: bool
-
-
-@dataclass(frozen=True)
-class Reset:
-    pass
-
-
-@dataclass(frozen=True)
-class PlayTrajectory:
-    playing: bool
-
-
-@dataclass(frozen=True)
-class StartRecording:
-    decimation: int = 1
-    note: str = ""
-
-
-@dataclass(frozen=True)
-class StopRecording:
-    pass
-
-
-Command = (
-    SetSwitches
-    | SetGains
-    | SetTranslation
-    | SetHandleForce
-    | ReleaseClient
-    | ScriptedPush
-    | Pause
-    | Reset
-    | PlayTrajectory
-    | StartRecording
-    | StopRecording
-)
-
-
-class SequencedSender:
-    """Puts commands on a queue (threading or multiprocessing) and numbers them, thread-safely.
-
-    The number is what LiveSession.submit returns: the command has taken effect once a snapshot's
-    ``commands_applied`` reaches it.
-    """
-
-    def __init__(self, target: Any) -> None:
-        self.target = target
-        self._lock = threading.Lock()
-        self._count = 0
-
-    def send(self, command: Any) -> int:
-        with self._lock:
-            try:
-                self.target.put_nowait(command)
-            except queue.Full:
-                raise InputError("the command queue is full; try again") from None
-            self._count += 1
-            return self._count
+log = logging.getLogger(__name__)
 
 
 def clamp_force(force_n: np.ndarray, limit_n: float) -> np.ndarray:
@@ -155,35 +79,60 @@ def clamp_force(force_n: np.ndarray, limit_n: float) -> np.ndarray:
     return f * (limit_n / norm) if norm > limit_n else f
 
 
-# -- what readers see ------------------------------------------------------------------------------
-class Snapshot(NamedTuple):
-    """An immutable copy of the state for the scene and the API."""
+class EventLog:
+    """Numbered events (from ``first_seq``), the last EVENTS_KEPT of them; appended by one thread."""
 
-    tick: int
-    sim_t_s: float
-    traj_t_s: float
-    paused: bool
-    playing: bool
-    safety_stop: bool
-    switches: Switches
-    gains: Gains
-    body_pos: np.ndarray  # (nbody, 3)
-    body_quat: np.ndarray  # (nbody, 4) wxyz
-    tcp_m: np.ndarray  # (2, 3)
-    applied_n: np.ndarray  # (2, 3)
-    estimated_n: np.ndarray  # (2, 3)
-    abs_pose: tuple[np.ndarray, np.ndarray]  # p [m], R of the actual absolute frame
-    abs_pose_d: tuple[np.ndarray, np.ndarray]
-    e_abs_m: float
-    e_rel_m: float
-    e_rel_rot_rad: float
-    terms: dict[str, np.ndarray]  # tau_rec, tau_biman, tau_vft, tau_ff, tau_u, tau_measured (n_q,)
-    q: np.ndarray
-    q_d: np.ndarray
-    recording: str | None
-    vft_translation: str = "force"
-    task_duration_s: float = 0.0
-    commands_applied: int = 0
+    def __init__(self, first_seq: int = 1) -> None:
+        self._events: collections.deque[Event] = collections.deque(maxlen=EVENTS_KEPT)
+        self._next = first_seq
+        self._lock = threading.Lock()
+
+    def add(self, sim_t_s: float, kind: str, message: str, t_wall: float | None = None) -> Event:
+        """Number and keep one event (t_wall: when it happened, now if None)."""
+        with self._lock:
+            event = Event(self._next, time.time() if t_wall is None else t_wall, sim_t_s, kind, message)
+            self._next += 1
+            self._events.append(event)
+        return event
+
+    def after(self, seq: int) -> list[Event]:
+        """The kept events numbered above seq, oldest first."""
+        with self._lock:
+            return [e for e in self._events if e.seq > seq]
+
+    def recent(self, n: int) -> list[Event]:
+        with self._lock:
+            return list(self._events)[-n:] if n > 0 else []
+
+    def clear(self) -> None:
+        with self._lock:
+            self._events.clear()
+
+    @property
+    def last_seq(self) -> int:
+        return self._next - 1
+
+
+class ResultLog:
+    """The loop's answers to commands (CommandResult), the last RESULTS_KEPT of them, by number."""
+
+    def __init__(self) -> None:
+        self._results: collections.OrderedDict[int, CommandResult] = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def add(self, result: CommandResult) -> None:
+        with self._lock:
+            self._results[result.seq] = result
+            while len(self._results) > RESULTS_KEPT:
+                self._results.popitem(last=False)
+
+    def get(self, seq: int) -> CommandResult | None:
+        with self._lock:
+            return self._results.get(seq)
+
+    def after(self, seq: int) -> list[CommandResult]:
+        with self._lock:
+            return [r for s, r in self._results.items() if s > seq]
 
 
 @dataclass
@@ -196,6 +145,8 @@ class LoopStats:
     tick_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
     overruns: int = 0
     rate_window: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2001))
+    #: time.monotonic() at the end of the last tick (0: none yet); the same clock in every process.
+    last_tick_monotonic: float = 0.0
 
     def summary(self) -> dict[str, float]:
         lag = np.array(self.lag_s) if self.lag_s else np.zeros(1)
@@ -210,6 +161,7 @@ class LoopStats:
             "tick_p99_us": float(np.percentile(tick, 99) * 1e6),
             "overruns": float(self.overruns),
             "ticks": float(self.ticks),
+            "last_tick_monotonic": float(self.last_tick_monotonic),
         }
 
 
@@ -229,7 +181,15 @@ def log_columns(robot: Robot) -> list[str]:
 
 
 class LiveSession:
-    """The real-time simulation of the demo (see the module docstring)."""
+    """The real-time simulation of the demo (see the module docstring).
+
+    Args:
+        robot, cmp: the arms and the CMP they run.
+        runs: where recordings go.
+        config, sensor, reference: controller options, sensor model and a prebuilt reference
+            (built from the CMP when None).
+        limits: size, duration and free-space limits of a recording.
+    """
 
     def __init__(
         self,
@@ -239,15 +199,17 @@ class LiveSession:
         config: ControllerConfig | None = None,
         sensor: SensorConfig | None = None,
         reference: Reference | None = None,
+        limits: RunLimits | None = None,
     ) -> None:
         self.robot = robot
         self.cmp = cmp
         self.runs = runs
+        self.limits = limits or RunLimits()
         self.reference = reference or reference_from_cmp(robot, cmp)
         self.plant = Plant(robot, sensor)
         self.controller = Controller(robot, self.reference, config or ControllerConfig())
         self._pin_data = robot.pin_model.createData()
-        self._commands: queue.Queue[Command] = queue.Queue(maxsize=10_000)
+        self._commands: queue.Queue[Numbered] = queue.Queue(maxsize=10_000)
         self._sender = SequencedSender(self._commands)
         self._applied = 0
         self._lock = threading.Lock()
@@ -262,15 +224,17 @@ class LiveSession:
         self._traj_t = 0.0
         self._tick = 0
         self._recorder: RunRecorder | None = None
+        self._closing: list[RunRecorder] = []  # stopped recorders whose writers still finish
         self._record_tick = 0
         self.stats = LoopStats()
-        self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=200)
+        self.events = EventLog()
+        self.results = ResultLog()
         n_hist = int(HISTORY_SECONDS * 1000 / HISTORY_EVERY_TICKS)
         self._history: dict[str, collections.deque[Any]] = {
             k: collections.deque(maxlen=n_hist)
             for k in ("t_s", "e_abs_m", "e_rel_m", "applied_n", "estimated_n", "terms_joint")
         }
-        self.history_joint = 0
+        self._history_joint = 0
         self._meas = self.plant.reset(self.reference.q_d[0])
         self._last_terms: Any = None
         self._snapshot = self._make_snapshot(None)
@@ -280,12 +244,35 @@ class LiveSession:
         """Queue a command for the next tick (never blocks; a full queue is an InputError).
 
         Returns:
-            Its sequence number: once ``snapshot().commands_applied`` reaches it, it has taken effect.
+            Its sequence number: once ``snapshot().commands_applied`` reaches it, it has taken effect
+            (or was refused: then ``result(seq)`` says why).
         """
         return self._sender.send(command)
 
+    def forward(self, seq: int, command: Command) -> None:
+        """Queue a command numbered elsewhere (by the web side of app.server.remote), in order.
+
+        Raises:
+            InputError: the queue is full (the command is answered as refused).
+        """
+        try:
+            self._commands.put_nowait((seq, command))
+        except queue.Full:
+            self.results.add(CommandResult(seq, False, "the command queue is full; try again", reason="busy"))
+            raise InputError("the command queue is full") from None
+
     def snapshot(self) -> Snapshot:
         return self._snapshot
+
+    def result(self, seq: int) -> CommandResult | None:
+        """The loop's answer to command seq, if it was refused or has a value (a run id)."""
+        return self.results.get(seq)
+
+    def events_after(self, seq: int) -> list[Event]:
+        return self.events.after(seq)
+
+    def recent_events(self, n: int) -> list[Event]:
+        return self.events.recent(n)
 
     def history(self) -> dict[str, list[Any]]:
         with self._lock:
@@ -315,22 +302,32 @@ class LiveSession:
                 series.clear()
         self._publish(force=True)
 
-    def stop(self) -> None:
+    def stop(self, reason: str = "stopped") -> None:
+        """Stop the loop thread and close a recording in progress (waiting for its writer)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
         if self._recorder is not None:
-            self._recorder.stop()
-            self._recorder.join()
+            self._recorder.stop(reason)
+            self._closing.append(self._recorder)
             self._recorder = None
+        for rec in self._closing:
+            rec.join()
+        self._closing.clear()
 
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
-    def event(self, kind: str, message: str) -> None:
-        self.events.append({"t_wall": time.time(), "sim_t_s": self.plant.t_s, "kind": kind, "message": message})
+    def health(self) -> LoopHealth:
+        """From the time since the last tick (see app.server.protocol.loop_health)."""
+        return loop_health(self.running, self.stats.last_tick_monotonic, time.monotonic())
+
+    def event(self, kind: str, message: str) -> Event:
+        event = self.events.add(self.plant.t_s, kind, message)
+        log.info("%s: %s", kind, message)
+        return event
 
     # -- the loop ----------------------------------------------------------------------------------
     def _run(self) -> None:
@@ -354,11 +351,13 @@ class LiveSession:
             self.stats.lag_s.append(lag)
             self.stats.rate_window.append(now)
             self.stats.ticks += 1
+            self.stats.last_tick_monotonic = time.monotonic()
             k += 1
 
     def tick(self) -> None:
         """One control tick (also callable directly, without the thread, e.g. in tests)."""
         self._apply_commands()
+        self._check_recorder()
         if self._paused:
             self._publish(force=self._tick % SNAPSHOT_EVERY_TICKS == 0)
             self._tick += 1
@@ -398,16 +397,17 @@ class LiveSession:
     def _apply_commands(self) -> None:
         while True:
             try:
-                cmd = self._commands.get_nowait()
+                seq, cmd = self._commands.get_nowait()
             except queue.Empty:
                 return
             try:
-                self._apply(cmd)
-            except Exception as exc:  # a bad command must never stop the loop
+                self._apply(seq, cmd)
+            except BimanualCmpError as exc:  # a refused command never stops the loop
+                self.results.add(CommandResult(seq, False, str(exc), reason="input"))
                 self.event("command_error", f"{type(cmd).__name__}: {exc}")
-            self._applied += 1
+            self._applied = seq
 
-    def _apply(self, cmd: Command) -> None:
+    def _apply(self, seq: int, cmd: Command) -> None:
         if isinstance(cmd, SetSwitches):
             self.controller.set_config(replace(self.controller.config, switches=cmd.switches))
         elif isinstance(cmd, SetGains):
@@ -433,21 +433,64 @@ class LiveSession:
             self.event("reset", "reset to the start of the task")
         elif isinstance(cmd, PlayTrajectory):
             self._playing = cmd.playing
+        elif isinstance(cmd, SetHistoryJoint):
+            if not (isinstance(cmd.joint, int) and 0 <= cmd.joint < self.robot.n_q):
+                raise InputError(f"joint index must be in [0, {self.robot.n_q}), got {cmd.joint!r}")
+            self._history_joint = cmd.joint
         elif isinstance(cmd, StartRecording):
-            if self._recorder is not None:
-                self._recorder.stop()  # its writer finishes the file in the background
-            self._recorder = RunRecorder(
+            self._start_recording(seq, cmd)
+        elif isinstance(cmd, StopRecording):
+            self._stop_recording(seq, cmd)
+
+    def _start_recording(self, seq: int, cmd: StartRecording) -> None:
+        if self._recorder is not None:
+            detail = "a recording is already in progress; stop it first (one recording at a time)"
+            self.results.add(CommandResult(seq, False, detail, reason="busy"))
+            return
+        try:
+            rec = RunRecorder(
                 self.runs,
                 log_columns(self.robot),
                 {"note": cmd.note, "load_kg": self.cmp.load_kg, "model_hash": self.robot.model_hash},
                 cmd.decimation,
+                self.limits,
             )
-            self._record_tick = 0
-            self.event("recording", f"recording {self._recorder.run_id}")
-        elif isinstance(cmd, StopRecording) and self._recorder is not None:
-            rows = self._recorder.stop()  # the writer thread completes the file; the loop does not wait
-            self.event("recording", f"stopped {self._recorder.run_id} with {rows} rows")
-            self._recorder = None
+        except (OSError, StorageError) as exc:  # not writable, or too little free space
+            detail = f"the run log cannot be created: {reason_of(exc) if isinstance(exc, OSError) else exc}"
+            self.results.add(CommandResult(seq, False, detail, reason="storage"))
+            self.event("recording_error", detail)
+            return
+        self._recorder = rec
+        self._record_tick = 0
+        self.results.add(CommandResult(seq, True, run_id=rec.run_id))
+        self.event("recording", f"recording {rec.run_id}")
+
+    def _stop_recording(self, seq: int, cmd: StopRecording) -> None:
+        rec = self._recorder
+        if rec is None or rec.run_id != cmd.run_id:
+            self.results.add(CommandResult(seq, False, "that run is not being recorded", reason="not_recording"))
+            return
+        rows = self._end_recording("stopped")
+        self.results.add(CommandResult(seq, True, run_id=cmd.run_id))
+        self.event("recording", f"stopped {cmd.run_id} with {rows} rows")
+
+    def _end_recording(self, reason: str) -> int:
+        """Hand the open recording to its writer to finish (never waits); returns the rows it got."""
+        rec = self._recorder
+        assert rec is not None
+        self._recorder = None
+        rows = rec.stop(reason)
+        self._closing.append(rec)
+        return rows
+
+    def _check_recorder(self) -> None:
+        """End a recording whose writer stopped by itself (an error or a cap); forget finished writers."""
+        rec = self._recorder
+        if rec is not None and rec.ended is not None:
+            self._end_recording(rec.ended)
+            self.event("recording_error" if rec.error else "recording", f"{rec.run_id} ended: {rec.ended}")
+        if self._closing and self._tick % 100 == 0:
+            self._closing = [r for r in self._closing if not r.done]
 
     def _reset(self) -> None:
         self._handles.clear()
@@ -512,7 +555,7 @@ class LiveSession:
     def _publish(self, force: bool) -> None:
         if self._tick % HISTORY_EVERY_TICKS == 0 and self._last_terms is not None:
             t = self._last_terms
-            j = self.history_joint
+            j = self._history_joint
             with self._lock:
                 h = self._history
                 h["t_s"].append(self.plant.t_s)
@@ -562,6 +605,7 @@ class LiveSession:
             vft_translation=self.controller.config.vft_translation,
             task_duration_s=self.reference.duration_s,
             commands_applied=self._applied,
+            history_joint=self._history_joint,
         )
 
     def metrics(self) -> dict[str, Any]:
@@ -577,8 +621,6 @@ class SessionAPI(Protocol):
 
     robot: Robot
     runs: RunStore
-    events: collections.deque[dict[str, Any]]
-    history_joint: int
 
     @property
     def stats(self) -> LoopSummaryLike: ...
@@ -586,15 +628,23 @@ class SessionAPI(Protocol):
     @property
     def running(self) -> bool: ...
 
+    def health(self) -> LoopHealth: ...
+
     def submit(self, command: Command) -> int: ...
 
+    def result(self, seq: int) -> CommandResult | None: ...
+
     def snapshot(self) -> Snapshot: ...
+
+    def events_after(self, seq: int) -> list[Event]: ...
+
+    def recent_events(self, n: int) -> list[Event]: ...
 
     def history(self) -> dict[str, list[Any]]: ...
 
     def metrics(self) -> dict[str, Any]: ...
 
-    def stop(self) -> None: ...
+    def stop(self, reason: str = "stopped") -> None: ...
 
 
 def metrics_of(s: Snapshot, loop: dict[str, float]) -> dict[str, Any]:

@@ -34,4 +34,6 @@ class ServerState:
     learning_progress: float = 0.0
     error: str | None = None
     scene_clients: int = 0
+    #: where the main port serves the scene ("/scene/"), None when there is no scene
+    scene_path: str | None = None
     extra: dict[str, str] = field(default_factory=dict)

@@ -1,0 +1,88 @@
+"""The HTTP API of the live demo (FastAPI): request/response schemas and one router per tag.
+
+Everything lives under ``/api``; the OpenAPI page is ``/docs``; ``/`` is the landing page and
+``/static`` its files. The API never touches the simulation directly: it reads the session's
+immutable snapshot and queues numbered commands, then waits (a few ms) until the loop has applied
+them, so a response already shows the effect of its request (and a refusal by the loop is an error).
+
+Errors are JSON ``{"detail": "..."}``: 400 for values the domain refuses (app.errors.InputError),
+404 for unknown names, 409 for stored files that cannot be used and for a second recording, 413 for
+bodies above ``MAX_BODY_BYTES``, 422 for requests that do not match their model (types are strict),
+503 while the loop is not ready (with the reason), 507 when the data folder is full.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app import __version__
+from app.errors import BimanualCmpError
+from app.server.api import cmps, control, runs, status
+from app.server.api.cmps import CMPCache
+from app.server.api.common import sanitize_issue, status_for
+from app.server.api.schemas import MAX_BODY_BYTES, ValidationErrorResponse
+from app.server.security import BodySizeLimit
+from app.server.state import ServerState
+
+log = logging.getLogger(__name__)
+
+
+def create_app(state: ServerState, static_dir: Path) -> FastAPI:
+    """The FastAPI application serving ``state`` and the landing page in ``static_dir``."""
+    app = FastAPI(
+        title="bimanual-cmp live demo",
+        version=__version__,
+        description="Two simulated KUKA LWR-4 arms under a bimanual Compliant-Movement-Primitive controller.",
+        docs_url="/docs",
+        redoc_url=None,
+    )
+    app.state.server = state
+    app.state.cmp_cache = CMPCache()
+    app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
+    hidden = [str(state.data_dir), str(state.data_dir.resolve())]
+
+    def scrub(text: str) -> str:
+        """No absolute server paths in answers: the data folder is shown as <data>."""
+        for folder in hidden:
+            text = text.replace(folder, "<data>")
+        return text
+
+    async def domain_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, BimanualCmpError)
+        return JSONResponse({"detail": scrub(str(exc))}, status_code=status_for(exc))
+
+    async def validation_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        issues = [sanitize_issue(e) for e in exc.errors()]
+        summary = "; ".join(f"{'.'.join(str(p) for p in i.loc)}: {i.msg}" for i in issues) or "invalid request"
+        body = ValidationErrorResponse(detail=summary, errors=issues)
+        return JSONResponse(body.model_dump(), status_code=422)
+
+    async def unexpected_error(request: Request, exc: Exception) -> JSONResponse:
+        log.error("internal error on %s %s", request.method, request.url.path, exc_info=exc)
+        return JSONResponse({"detail": f"internal error ({type(exc).__name__}); see the server log"}, status_code=500)
+
+    app.add_exception_handler(BimanualCmpError, domain_error)
+    app.add_exception_handler(Exception, unexpected_error)
+    app.add_exception_handler(RequestValidationError, validation_error)
+
+    @app.get("/", include_in_schema=False)
+    def landing_page() -> FileResponse:
+        index = static_dir / "index.html"
+        if not index.is_file():
+            raise HTTPException(status_code=404, detail="the landing page is missing (static/index.html)")
+        return FileResponse(index, media_type="text/html", headers={"Cache-Control": "no-cache"})
+
+    app.mount("/static", StaticFiles(directory=static_dir, check_dir=False), name="static")
+    for module in (status, control, cmps, runs):
+        app.include_router(module.router)
+    return app
+
+
+__all__ = ["create_app"]

@@ -1,0 +1,122 @@
+"""Routes tagged ``runs``: the run logs, and starting/stopping a recording.
+
+Concurrency (documented in the README): **one recording at a time**. ``start`` answers with the run
+id the loop acknowledged for *this* request; a ``start`` while a recording is open answers 409.
+``stop`` takes that run id; stopping a run that already ended returns its metadata (200), a run id
+that was never recorded is 404 (other runs are never listed in errors).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException
+from fastapi import Path as PathParam
+from fastapi.responses import Response
+
+from app.server.api.common import APPLY_TIMEOUT_S, Session, State, refuse_if_refused, send, wait_for
+from app.server.api.schemas import (
+    ERROR_RESPONSES,
+    SESSION_RESPONSES,
+    BrokenRunFile,
+    ErrorResponse,
+    RecordingRequest,
+    RecordingResponse,
+    RunListResponse,
+    RunMeta,
+    RunSummary,
+    StopRequest,
+)
+from app.server.protocol import StartRecording, StopRecording
+from app.server.runlog import RUN_ID_PATTERN
+from app.server.state import ServerState
+
+RunId = Annotated[str, PathParam(max_length=64, description=f"a run id ({RUN_ID_PATTERN.pattern})")]
+RUN_RESPONSES: dict[int | str, dict[str, Any]] = {**ERROR_RESPONSES, 404: {"model": ErrorResponse}}
+RECORDING_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **SESSION_RESPONSES,
+    404: {"model": ErrorResponse, "description": "no such run"},
+    409: {"model": ErrorResponse, "description": "a recording is already in progress"},
+    507: {"model": ErrorResponse, "description": "the data folder is full or cannot be written"},
+}
+
+router = APIRouter(prefix="/api", tags=["runs"])
+
+
+def run_summary(meta: dict[str, Any], cls: type[RunSummary] = RunSummary) -> RunSummary:
+    """Run metadata as a model, with the URL of its CSV."""
+    run_id = str(meta.get("run_id", ""))
+    return cls.model_validate({**meta, "csv_url": f"/api/runs/{run_id}/csv"})
+
+
+def run_meta(state: ServerState, run_id: str) -> RunMeta:
+    """A run's metadata: 400 for a malformed id, 404 for an unknown one, 409 for a broken file."""
+    model = run_summary(state.runs.meta(run_id), RunMeta)
+    assert isinstance(model, RunMeta)
+    return model
+
+
+@router.get("/runs", response_model=RunListResponse)
+def list_runs(state: State) -> RunListResponse:
+    """The recorded runs, newest first (broken metadata files are listed apart)."""
+    s = state.session
+    metas, broken = state.runs.listing()
+    recording = s.snapshot().recording if s is not None and s.health().ready else None
+    return RunListResponse(
+        runs=[run_summary(m) for m in metas],
+        recording=recording,
+        broken=[BrokenRunFile(name=b.name, reason=b.reason) for b in broken],
+    )
+
+
+@router.post("/runs/start", response_model=RecordingResponse, responses=RECORDING_RESPONSES)
+def start_run(state: State, s: Session, body: RecordingRequest) -> RecordingResponse:
+    """Start recording a run log; the answer names the run this request started (409 if one is open)."""
+    seq = send(s, StartRecording(body.decimation, body.note))
+    wait_for(s, lambda snap: snap.commands_applied >= seq)
+    result = s.result(seq)
+    if result is None:
+        raise HTTPException(status_code=503, detail="the control loop did not acknowledge the start in time")
+    refuse_if_refused(result)
+    assert result.run_id is not None
+    return RecordingResponse(run_id=result.run_id, recording=True, meta=run_meta(state, result.run_id))
+
+
+@router.post("/runs/stop", response_model=RecordingResponse, responses=RECORDING_RESPONSES)
+def stop_run(state: State, s: Session, body: StopRequest) -> RecordingResponse:
+    """Stop the recording ``run_id``; answers once its file and metadata are complete."""
+    run_id = body.run_id
+    meta = run_meta(state, run_id)  # 404 for a run that never existed
+    if s.snapshot().recording == run_id:
+        seq = send(s, StopRecording(run_id))
+        wait_for(s, lambda snap: snap.commands_applied >= seq)
+        result = s.result(seq)
+        if result is not None and result.reason != "not_recording":  # it may have ended by itself
+            refuse_if_refused(result)
+        # the loop hands the file to its writer thread; answer once the writer has completed it
+        deadline = time.monotonic() + APPLY_TIMEOUT_S
+        while time.monotonic() < deadline and not (meta := run_meta(state, run_id)).stopped_utc:
+            time.sleep(0.005)
+    return RecordingResponse(run_id=run_id, recording=s.snapshot().recording == run_id, meta=meta)
+
+
+@router.get("/runs/{run_id}", response_model=RunMeta, responses=RUN_RESPONSES)
+def get_run(state: State, run_id: RunId) -> RunMeta:
+    """A run's metadata (columns, rows, decimation, note, status, ...)."""
+    return run_meta(state, run_id)
+
+
+@router.get(
+    "/runs/{run_id}/csv",
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}, "description": "the log up to its complete lines"}, **RUN_RESPONSES},
+)
+def get_run_csv(state: State, run_id: RunId) -> Response:
+    """Download a run log as CSV (one header line, then one line per recorded tick)."""
+    data = state.runs.complete_csv_bytes(run_id)  # 400 / 404 / 409 before any file is read
+    return Response(
+        content=data,
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{run_id}.csv"', "Cache-Control": "no-store"},
+    )

@@ -1,0 +1,471 @@
+"""Request and response models of the HTTP API (pydantic).
+
+Request bodies are strict: unknown fields, NaN/inf, ``true`` for a number and ``"25"`` for a number
+are refused (422). The gain models are derived from app.controller.Gains and its GAIN_BOUNDS, the
+variant and translation names from VARIANTS and VftTranslation: each is written once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    StrictFloat,
+    StrictInt,
+    StrictStr,
+    create_model,
+    model_validator,
+)
+
+from app.controller import GAIN_BOUNDS, VARIANTS, Gains, VftTranslation
+from app.experiment import PushProfile
+from app.robot import ARMS
+from app.server.runlog import RUN_ID_PATTERN
+
+#: Largest request body accepted, for every request [bytes].
+MAX_BODY_BYTES = 16 * 1024
+#: Bounds that keep request numbers physical (PushProfile checks the rest with its own messages).
+MAX_PUSH_START_S = 600.0
+MAX_DIRECTION_COMPONENT = 1e6
+
+if TYPE_CHECKING:
+    VariantName = str
+    ArmName = str
+else:
+    VariantName = Literal[tuple(VARIANTS)]
+    ArmName = Literal[ARMS]
+#: The experiment's push defaults (the API's start is relative to now, so it defaults to 0).
+PUSH_DEFAULTS = PushProfile()
+TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
+RunIdText = Annotated[StrictStr, Field(max_length=64, pattern=RUN_ID_PATTERN.pattern, description="a run id")]
+
+
+# -- models: common --------------------------------------------------------------------------------
+class RequestModel(BaseModel):
+    """Base of request bodies: unknown fields and NaN/inf are refused; fields are Strict* types (no coercion)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ErrorResponse(BaseModel):
+    """Why a request was refused."""
+
+    detail: str
+
+
+class ValidationIssue(BaseModel):
+    """One problem found in a request that does not match its model."""
+
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationErrorResponse(BaseModel):
+    """A request that does not match its model (422): a summary and every issue."""
+
+    detail: str
+    errors: list[ValidationIssue]
+
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorResponse, "description": "a value the controller or the experiment refuses"},
+    413: {"model": ErrorResponse, "description": f"request body above {MAX_BODY_BYTES} bytes"},
+    422: {"model": ValidationErrorResponse, "description": "the request does not match its model"},
+}
+SESSION_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    503: {"model": ErrorResponse, "description": "the live session is not ready (the CMP is being learned)"},
+}
+
+
+# -- models: health, state, metrics ----------------------------------------------------------------
+class HealthResponse(BaseModel):
+    """Whether the server is up and what it is doing; ``ready`` comes from the time since the last tick."""
+
+    status: Literal["starting", "learning", "running", "stalled", "restarting", "error"]
+    ready: bool = Field(description="the control loop ticked within the last 0.5 s and accepts commands")
+    reason: str | None = Field(description="why it is not ready")
+    loop: str = Field(description="the loop: absent, starting, running, stalled, dead, restarting or failed")
+    last_tick_age_s: float | None = Field(description="seconds since the loop's last tick")
+    loop_restarts: int = Field(description="how often the loop process was restarted")
+    learning_progress: float = Field(description="0..1 while the CMP is learned")
+    error: str | None
+    scene_url: str | None = Field(description="address of the 3D scene (on this server's port), None without it")
+    viser_port: int | None = Field(description="internal (loopback) port of the scene server; use scene_url")
+    scene_clients: int
+    loop_rate_hz: float | None = Field(description="measured rate of the control loop over its last ~2 s")
+    version: str
+
+
+class SwitchesModel(BaseModel):
+    """Which feed-forward terms of tau_ff are on."""
+
+    tau_rec: bool
+    tau_biman: bool
+    tau_vft: bool
+
+
+def _gain_field(name: str, optional: bool) -> Any:
+    lo, hi = GAIN_BOUNDS[name]
+    kind = StrictFloat | None if optional else float
+    return (kind, Field(None if optional else ..., ge=lo, le=hi, description=f"[{lo:g}, {hi:g}]"))
+
+
+if TYPE_CHECKING:  # the models are made from Gains' fields at import; mypy sees their bases
+    GainsModel = BaseModel
+else:
+    #: All gains of the controller (SI units; the fields and limits of app.controller.Gains).
+    GainsModel = create_model(
+        "GainsModel",
+        __doc__="All gains of the controller (SI units; see app.controller.Gains and GAIN_BOUNDS).",
+        **{f.name: _gain_field(f.name, False) for f in fields(Gains)},
+    )
+
+
+class ArmVectors(BaseModel):
+    """One 3-vector per arm (world frame)."""
+
+    left: list[float]
+    right: list[float]
+
+
+class JointTerms(BaseModel):
+    """The torque terms of the last tick, one value per joint [Nm]."""
+
+    tau_rec: list[float]
+    tau_biman: list[float]
+    tau_vft: list[float]
+    tau_ff: list[float]
+    tau_u: list[float]
+    tau_measured: list[float]
+
+
+class StateResponse(BaseModel):
+    """The live state as of the latest snapshot (published at about 60 Hz)."""
+
+    tick: int
+    sim_t_s: float
+    traj_t_s: float
+    task_duration_s: float
+    paused: bool
+    playing: bool
+    safety_stop: bool
+    switches: SwitchesModel
+    variant: str | None = Field(description="the paper's variant these switches form, if any")
+    vft_translation: str = Field(description="what tau_vft copies: force (the paper) or displacement")
+    gains: GainsModel
+    recording: str | None = Field(description="id of the run being recorded")
+    e_abs_m: float = Field(description="|absolute position error|")
+    e_rel_m: float = Field(description="|relative position error|")
+    e_rel_rot_rad: float
+    applied_n: ArmVectors = Field(description="true external force on each arm [N]")
+    estimated_n: ArmVectors = Field(description="force the controller estimates from its torque sensors [N]")
+    tcp_m: ArmVectors
+    joint_names: list[str]
+    q: list[float]
+    q_d: list[float]
+    terms: JointTerms
+
+
+class LoopSummary(BaseModel):
+    """Timing of the control loop, measured in it."""
+
+    rate_hz: float
+    lag_p50_ms: float
+    lag_p99_ms: float
+    tick_p50_us: float
+    tick_p99_us: float
+    overruns: float
+    ticks: float
+
+
+class SessionEvent(BaseModel):
+    """Something the session reported (safety stop, reset, recording, refused command...)."""
+
+    seq: int = Field(description="numbered from 1; GET /api/events?after=seq returns the later ones")
+    t_wall: float
+    sim_t_s: float
+    kind: str
+    message: str
+
+
+class MetricsResponse(BaseModel):
+    """The numbers a dashboard shows, plus the last events. Per-arm lists are in ``arms`` order."""
+
+    sim_t_s: float
+    traj_t_s: float
+    e_abs_m: float
+    e_rel_m: float
+    e_rel_rot_rad: float
+    arms: list[str]
+    applied_n: list[float] = Field(description="|true external force| per arm [N]")
+    estimated_n: list[float] = Field(description="|estimated external force| per arm [N]")
+    safety_stop: bool
+    paused: bool
+    playing: bool
+    recording: str | None
+    switches: SwitchesModel
+    loop: LoopSummary
+    events: list[SessionEvent]
+
+
+class EventsResponse(BaseModel):
+    """The events numbered above ``after`` that are still kept (oldest first), and the last number."""
+
+    events: list[SessionEvent]
+    last_seq: int
+
+
+class HistoryResponse(BaseModel):
+    """The last ~20 s at 50 Hz: errors, force magnitudes per arm and the terms on one joint."""
+
+    arms: list[str]
+    t_s: list[float]
+    e_abs_m: list[float]
+    e_rel_m: list[float]
+    applied_n: list[list[float]]
+    estimated_n: list[list[float]]
+    terms_joint: str = Field(description="the joint of terms (tau_rec, tau_biman, tau_vft)")
+    terms: list[list[float]]
+
+
+# -- models: commands ------------------------------------------------------------------------------
+class SwitchesRequest(RequestModel):
+    """Either a variant of the paper, or any of the three switches (the others keep their value)."""
+
+    variant: VariantName | None = None
+    tau_rec: StrictBool | None = None
+    tau_biman: StrictBool | None = None
+    tau_vft: StrictBool | None = None
+    vft_translation: VftTranslation | None = Field(
+        None, description="what tau_vft copies: the estimated force (the paper) or the TCP displacement"
+    )
+
+    @model_validator(mode="after")
+    def one_form(self) -> SwitchesRequest:
+        booleans = (self.tau_rec, self.tau_biman, self.tau_vft)
+        if self.variant is not None and any(b is not None for b in booleans):
+            raise ValueError("give either a variant or switches, not both")
+        if self.variant is None and all(b is None for b in booleans) and self.vft_translation is None:
+            raise ValueError("give a variant, vft_translation, or at least one of tau_rec, tau_biman, tau_vft")
+        return self
+
+
+class SwitchesResponse(BaseModel):
+    """The switches now in force."""
+
+    switches: SwitchesModel
+    variant: str | None
+    vft_translation: str
+    applied: bool = Field(description="the loop applied the change before this response")
+
+
+if TYPE_CHECKING:
+    GainsUpdate = RequestModel
+else:
+    #: Any subset of the gains; the others keep their value. Each within GAIN_BOUNDS (422 otherwise).
+    GainsUpdate = create_model(
+        "GainsUpdate",
+        __base__=RequestModel,
+        __doc__="Any subset of the gains; the others keep their value (limits: app.controller.GAIN_BOUNDS).",
+        **{f.name: _gain_field(f.name, True) for f in fields(Gains)},
+    )
+
+
+class GainsResponse(BaseModel):
+    """The gains now in force."""
+
+    gains: GainsModel
+    applied: bool
+
+
+ControlAction = Literal["pause", "resume", "reset", "play", "stop"]
+
+
+class ControlRequest(RequestModel):
+    """pause/resume the simulation, reset it to the start of the task, play/stop the trajectory."""
+
+    action: ControlAction
+
+
+class ControlResponse(BaseModel):
+    """The loop's run state after the action."""
+
+    action: ControlAction
+    paused: bool
+    playing: bool
+    sim_t_s: float
+    traj_t_s: float
+    applied: bool
+
+
+class PushRequest(RequestModel):
+    """A scripted push F(t) = peak sin^2(pi (t - start) / duration), as in ``python -m app experiment``."""
+
+    arm: ArmName = PUSH_DEFAULTS.arm
+    direction: tuple[StrictFloat, StrictFloat, StrictFloat] = Field(
+        default=PUSH_DEFAULTS.direction, description="world direction, normalised by the server"
+    )
+    peak_n: StrictFloat = Field(default=PUSH_DEFAULTS.peak_n, description="peak force [N]")
+    start_s: StrictFloat = Field(default=0.0, ge=0.0, le=MAX_PUSH_START_S, description="delay from now [s]")
+    duration_s: StrictFloat = Field(default=PUSH_DEFAULTS.duration_s, description="length of the bump [s]")
+
+    @model_validator(mode="after")
+    def bounded_direction(self) -> PushRequest:
+        if any(abs(c) > MAX_DIRECTION_COMPONENT for c in self.direction):
+            raise ValueError(f"direction components must be within +-{MAX_DIRECTION_COMPONENT:g}")
+        return self
+
+
+class PushResponse(BaseModel):
+    """The push as the loop runs it."""
+
+    arm: str
+    direction: list[float] = Field(description="unit vector")
+    peak_n: float
+    start_s: float
+    duration_s: float
+    sim_t_s: float = Field(description="simulation time when the push was queued")
+    applied: bool
+
+
+# -- models: CMPs ----------------------------------------------------------------------------------
+class CMPInfo(BaseModel):
+    """What a stored CMP is: its task parameter, size, provenance and fit quality."""
+
+    name: str
+    file: str
+    size_bytes: int
+    load_kg: float
+    duration_s: float
+    n_joints: int
+    n_kernels_q: int
+    n_kernels_tau: int
+    model_hash: str
+    model_matches: bool | None = Field(description="made for the model the session runs (None: not known yet)")
+    active: bool = Field(description="the CMP the live session runs")
+    created_utc: str
+    fit_rms_max_q_rad: float | None
+    fit_rms_max_tau_nm: float | None
+
+
+class CMPFileProblem(BaseModel):
+    """A stored file that could not be read as a CMP."""
+
+    name: str
+    reason: str
+
+
+class CMPListResponse(BaseModel):
+    """The CMP files in the data folder."""
+
+    cmps: list[CMPInfo]
+    invalid: list[CMPFileProblem]
+
+
+class CMPWeights(BaseModel):
+    """Every learned parameter of a CMP (see app.cmp.primitive for the layout)."""
+
+    dmp_w: list[list[float]]
+    dmp_y0: list[float]
+    dmp_g: list[float]
+    dmp_tau_s: float
+    dmp_alpha_z: float
+    dmp_beta_z: float
+    dmp_alpha_x: float
+    torque_w: list[list[float]]
+    torque_c: list[float]
+    torque_h: list[float]
+
+
+class CMPDetail(BaseModel):
+    """A stored CMP: metadata, per-joint fit RMS and weights."""
+
+    info: CMPInfo
+    joint_names: list[str]
+    fit_rms: dict[str, list[float]]
+    meta: dict[str, Any]
+    weights: CMPWeights
+
+
+class CMPTrajectory(BaseModel):
+    """A CMP sampled on a uniform grid: q_d(t) [rad] and tau_f(t) [Nm], one row per sample."""
+
+    name: str
+    dt_s: float
+    joint_names: list[str]
+    t_s: list[float]
+    q_d: list[list[float]]
+    tau_f: list[list[float]]
+
+
+# -- models: runs ----------------------------------------------------------------------------------
+class RunSummary(BaseModel):
+    """One run log (see app.server.runlog for what each field means)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    run_id: str
+    status: str | None = Field(None, description="recording, stopped, capped, error or interrupted")
+    started_utc: str | None = None
+    stopped_utc: str | None = None
+    decimation: int | None = None
+    rows: int | None = Field(None, description="rows written to the CSV")
+    dropped_rows: int | None = Field(None, description="rows the writer could not take")
+    bytes: int | None = None
+    ended: str | None = Field(None, description="why it ended (stopped, a cap, a write error, a dead loop)")
+    error: str | None = None
+    note: str | None = None
+    load_kg: float | None = None
+    model_hash: str | None = None
+    csv_url: str = ""
+
+
+class RunMeta(RunSummary):
+    """One run log with its columns and any further metadata the recorder wrote."""
+
+    model_config = ConfigDict(extra="allow")
+
+    columns: list[str] = Field(default_factory=list)
+
+
+class BrokenRunFile(BaseModel):
+    """A run-metadata file that cannot be read (it is not served)."""
+
+    name: str
+    reason: str
+
+
+class RunListResponse(BaseModel):
+    """The run logs, newest first, the one being recorded, and metadata files that are broken."""
+
+    runs: list[RunSummary]
+    recording: str | None
+    broken: list[BrokenRunFile]
+
+
+class RecordingRequest(RequestModel):
+    """Start logging every ``decimation``-th tick. One recording at a time: 409 while one is open."""
+
+    decimation: StrictInt = Field(default=10, ge=1, le=1000)
+    note: StrictStr = Field(default="", max_length=200)
+
+
+class StopRequest(RequestModel):
+    """Which recording to stop: the run id that POST /api/runs/start returned."""
+
+    run_id: RunIdText
+
+
+class RecordingResponse(BaseModel):
+    """The recording's run id, whether it is still recording, and its metadata."""
+
+    run_id: str
+    recording: bool
+    meta: RunMeta | None

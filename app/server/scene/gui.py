@@ -1,0 +1,397 @@
+"""The scene's shared control panel: switches, translation, gains, run buttons, plots and metrics.
+
+Built once when the session appears. Callbacks send commands; ``sync`` shows the session's values
+(changed from the API or another tab) a few times per second, without sending anything back. A value
+that is not valid for its control (a non-finite or out-of-range number, an unknown choice) is refused
+and the control goes back to its previous value, for everyone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any, get_args
+
+import numpy as np
+import viser
+from viser import uplot
+
+from app.controller import GAIN_BOUNDS, Gains, Switches, VftTranslation
+from app.errors import InputError
+from app.server.protocol import (
+    Pause,
+    PlayTrajectory,
+    Reset,
+    SetGains,
+    SetHistoryJoint,
+    SetSwitches,
+    SetTranslation,
+    Snapshot,
+    StartRecording,
+    StopRecording,
+)
+from app.server.scene.handles import submit_quietly
+from app.server.session import SessionAPI
+from app.server.state import ServerState
+
+if TYPE_CHECKING:
+    from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1.1
+
+log = logging.getLogger(__name__)
+
+PLOT_SECONDS = 10.0
+#: A GUI control the user touched is not overwritten from the session for this long [s].
+USER_EDIT_HOLD_S = 0.5
+EVENTS_SHOWN = 5
+SWITCH_NAMES = tuple(Switches._fields)
+TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
+#: Gain sliders: field of Gains -> (label, step); their ranges are app.controller.GAIN_BOUNDS.
+GAIN_SLIDERS: dict[str, tuple[str, float]] = {
+    "K_q_nm_per_rad": ("K_q [Nm/rad]", 1.0),
+    "K_abs_pos_n_per_m": ("K_abs position [N/m]", 1.0),
+    "K_rel_pos_n_per_m": ("K_rel position [N/m]", 10.0),
+    "K_rel_rot_nm_per_rad": ("K_rel rotation [Nm/rad]", 0.5),
+}
+PLOT_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c")
+
+
+def assign(handle: Any, value: Any) -> None:
+    """Set a GUI input's value (mypy reads viser's generic ``value`` property as read-only)."""
+    handle.value = value
+
+
+def valid_gain(field: str, value: Any) -> bool:
+    """Whether value is a finite number within GAIN_BOUNDS[field]."""
+    lo, hi = GAIN_BOUNDS[field]
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and lo <= value <= hi
+
+
+class SceneGui:
+    """The shared control panel (see the module docstring)."""
+
+    gui_status: viser.GuiMarkdownHandle
+    gui_progress: GuiProgressBarHandle
+    gui_pause: viser.GuiButtonHandle
+    gui_reset: viser.GuiButtonHandle
+    gui_trajectory: viser.GuiButtonHandle
+    gui_recording: viser.GuiButtonHandle
+    gui_show_frames: viser.GuiCheckboxHandle
+    gui_joint: viser.GuiDropdownHandle[str]
+    gui_translation: viser.GuiDropdownHandle[str]
+    gui_plot_errors: viser.GuiUplotHandle
+    gui_plot_forces: viser.GuiUplotHandle
+    gui_plot_terms: viser.GuiUplotHandle
+    gui_metrics: viser.GuiMarkdownHandle
+
+    def __init__(self, state: ServerState, on_show_frames: Callable[[bool], None]) -> None:
+        self._state = state
+        self._on_show_frames = on_show_frames
+        self._lock = threading.RLock()
+        self._sync_local = threading.local()  # marks GUI assignments made by the sync itself
+        self._pending_switches: tuple[Switches, float] | None = None
+        self._pending_gains: tuple[Gains, float] | None = None
+        self.gui_switches: dict[str, viser.GuiCheckboxHandle] = {}
+        self.gui_gains: dict[str, viser.GuiSliderHandle[float]] = {}
+        self._good: dict[str, Any] = {}  # the last accepted value of each control
+
+    # -- building ----------------------------------------------------------------------------------
+    def build_status(self, gui: viser.GuiApi) -> None:
+        gui.configure_theme(control_layout="collapsible", control_width="medium", show_share_button=False)
+        self.gui_status = gui.add_markdown(self.status_text(), order=0)
+        self.gui_progress = gui.add_progress_bar(100 * self._state.learning_progress, animated=True, order=1)
+
+    def build(self, gui: viser.GuiApi, session: SessionAPI) -> None:
+        snap = session.snapshot()
+        with gui.add_folder("Feed-forward terms", order=10):
+            for name in SWITCH_NAMES:
+                box = gui.add_checkbox(name, bool(getattr(snap.switches, name)))
+                box.on_update(self._switch_callback(name))
+                self.gui_switches[name] = box
+            self.gui_translation = gui.add_dropdown("tau_vft copies", TRANSLATIONS, initial_value=snap.vft_translation)
+            self._good["translation"] = snap.vft_translation
+
+            @self.gui_translation.on_update
+            def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
+                self.on_translation_changed(event.target.value)
+
+        with gui.add_folder("Gains", order=20):
+            for field, (label, step) in GAIN_SLIDERS.items():
+                lo, hi = GAIN_BOUNDS[field]
+                value = float(np.clip(getattr(snap.gains, field), lo, hi))
+                slider = gui.add_slider(label, min=lo, max=hi, step=step, initial_value=value)
+                slider.on_update(self._gain_callback(field))
+                self.gui_gains[field] = slider
+        with gui.add_folder("Run", order=30):
+            self.gui_pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+            self.gui_pause.on_click(lambda _: self.on_pause_clicked())
+            self.gui_reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
+            self.gui_reset.on_click(lambda _: self.on_reset_clicked())
+            self.gui_trajectory = gui.add_button("Stop trajectory")
+            self.gui_trajectory.on_click(lambda _: self.on_trajectory_clicked())
+            self.gui_recording = gui.add_button("Start recording", icon=viser.Icon.PLAYER_RECORD)
+            self.gui_recording.on_click(lambda _: self.on_recording_clicked())
+        with gui.add_folder("Interaction", order=40):
+            self.gui_show_frames = gui.add_checkbox(
+                "Show absolute frames", False, hint="yellow: actual, green: desired"
+            )
+            self.gui_show_frames.on_update(lambda ev: self._on_show_frames(bool(ev.target.value)))
+        with gui.add_folder("Plots", order=50):
+            names = list(session.robot.joint_names)
+            self.gui_joint = gui.add_dropdown("Joint", names, initial_value=names[snap.history_joint])
+            self._good["joint"] = names[snap.history_joint]
+
+            @self.gui_joint.on_update
+            def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
+                self.on_joint_changed(event.target.value)
+
+            self.gui_plot_errors = self._add_plot(gui, "Task errors [mm]", ("|e_abs|", "|e_rel|"))
+            self.gui_plot_forces = self._add_plot(
+                gui, "Forces [N]", ("applied left", "applied right", "estimated left", "estimated right")
+            )
+            self.gui_plot_terms = self._add_plot(gui, "Torque terms [Nm]", SWITCH_NAMES)
+        with gui.add_folder("Metrics", order=60):
+            self.gui_metrics = gui.add_markdown("")
+        self.gui_progress.visible = False
+
+    @staticmethod
+    def _add_plot(gui: viser.GuiApi, title: str, labels: tuple[str, ...]) -> viser.GuiUplotHandle:
+        series: list[uplot.Series] = [{"label": "t [s]"}]
+        series += [
+            {"label": lab, "stroke": PLOT_COLOURS[i % len(PLOT_COLOURS)], "width": 1.5} for i, lab in enumerate(labels)
+        ]
+        data = tuple(np.zeros(2) if i else np.array([0.0, 0.02]) for i in range(len(labels) + 1))
+        return gui.add_uplot(
+            data,
+            tuple(series),
+            title=title,
+            height=170,
+            scales={"x": {"time": False}},
+            legend={"show": True, "live": False},
+        )
+
+    def clear(self) -> None:
+        self.gui_switches.clear()
+        self.gui_gains.clear()
+        self._good.clear()
+
+    # -- callbacks ---------------------------------------------------------------------------------
+    def _switch_callback(self, name: str) -> Any:
+        def on_update(event: viser.GuiEvent[viser.GuiCheckboxHandle]) -> None:
+            self.on_switch_changed(name, event.target.value)
+
+        return on_update
+
+    def _gain_callback(self, field: str) -> Any:
+        def on_update(event: viser.GuiEvent[viser.GuiSliderHandle[float]]) -> None:
+            self.on_gain_changed(field, event.target.value)
+
+        return on_update
+
+    def on_switch_changed(self, name: str, value: Any) -> Switches | None:
+        """A switch checkbox changed: send the switches with this one changed.
+
+        Returns:
+            The switches sent, or None (no session, a sync-made change, or a refused value).
+        """
+        session = self._state.session
+        if session is None or self._in_sync() or name not in SWITCH_NAMES:
+            return None
+        if not isinstance(value, bool):
+            self._restore(self.gui_switches.get(name), bool(getattr(session.snapshot().switches, name)))
+            return None
+        with self._lock:
+            base = self._recent(self._pending_switches) or session.snapshot().switches
+            new = base._replace(**{name: value})
+            self._pending_switches = (new, time.monotonic())
+            submit_quietly(session, SetSwitches(new))
+        return new
+
+    def on_translation_changed(self, translation: Any) -> str | None:
+        """The translation dropdown changed: what tau_vft copies, the force (paper) or the displacement."""
+        session = self._state.session
+        if session is None or self._in_sync():
+            return None
+        if translation not in TRANSLATIONS:
+            self._restore(getattr(self, "gui_translation", None), self._good.get("translation"))
+            return None
+        self._good["translation"] = translation
+        submit_quietly(session, SetTranslation(translation))
+        return str(translation)
+
+    def on_gain_changed(self, field: str, value: Any) -> Gains | None:
+        """A gain slider moved: send the gains with this field changed (the others as they are).
+
+        Returns:
+            The gains sent, or None (no session, a sync-made change, or a refused value: then the
+            slider goes back to the gain in force).
+        """
+        session = self._state.session
+        if session is None or self._in_sync() or field not in GAIN_SLIDERS:
+            return None
+        with self._lock:
+            base = self._recent(self._pending_gains) or session.snapshot().gains
+            if not valid_gain(field, value):
+                log.warning("gain %s=%r from the scene refused", field, value)
+                self._restore(self.gui_gains.get(field), float(getattr(base, field)))
+                return None
+            try:
+                new = replace(base, **{field: float(value)})
+            except InputError as exc:
+                log.warning("gain refused: %s", exc)
+                self._restore(self.gui_gains.get(field), float(getattr(base, field)))
+                return None
+            self._pending_gains = (new, time.monotonic())
+            submit_quietly(session, SetGains(new))
+        return new
+
+    def on_joint_changed(self, joint_name: Any) -> int | None:
+        """The plotted joint changed: the session records that joint's torque terms from now on."""
+        session = self._state.session
+        if session is None or self._in_sync():
+            return None
+        if joint_name not in session.robot.joint_names:
+            self._restore(getattr(self, "gui_joint", None), self._good.get("joint"))
+            return None
+        self._good["joint"] = joint_name
+        joint = session.robot.joint_names.index(joint_name)
+        submit_quietly(session, SetHistoryJoint(joint))
+        return joint
+
+    def on_pause_clicked(self) -> None:
+        session = self._state.session
+        if session is not None:
+            submit_quietly(session, Pause(not session.snapshot().paused))
+
+    def on_reset_clicked(self) -> None:
+        session = self._state.session
+        if session is not None:
+            submit_quietly(session, Reset())
+
+    def on_trajectory_clicked(self) -> None:
+        session = self._state.session
+        if session is not None:
+            submit_quietly(session, PlayTrajectory(not session.snapshot().playing))
+
+    def on_recording_clicked(self) -> None:
+        session = self._state.session
+        if session is not None:
+            recording = session.snapshot().recording
+            submit_quietly(session, StopRecording(recording) if recording else StartRecording(note="viser scene"))
+
+    def _restore(self, handle: Any, value: Any) -> None:
+        """Put a control back to value without sending anything (a refused edit)."""
+        if handle is not None and value is not None:
+            with self._syncing():
+                assign(handle, value)
+
+    def _in_sync(self) -> bool:
+        return bool(getattr(self._sync_local, "active", False))
+
+    @contextlib.contextmanager
+    def _syncing(self) -> Iterator[None]:
+        """GUI assignments made inside fire our callbacks synchronously; they must not send commands."""
+        self._sync_local.active = True
+        try:
+            yield
+        finally:
+            self._sync_local.active = False
+
+    @staticmethod
+    def _recent(pending: tuple[Any, float] | None) -> Any:
+        """The value this scene sent last, while the session may not have published it yet."""
+        if pending is not None and time.monotonic() - pending[1] < USER_EDIT_HOLD_S:
+            return pending[0]
+        return None
+
+    # -- sync --------------------------------------------------------------------------------------
+    def status_text(self) -> str:
+        st = self._state
+        if st.status == "error":
+            return f"**Error:** {st.error or 'unknown'}"
+        if st.session is None:
+            progress = 100 * st.learning_progress
+            return f"**{st.status}**: learning the CMP, {progress:.0f} %. The scene appears when it is ready."
+        health = st.session.health()
+        if not health.ready:
+            return f"**{health.state}**: {health.reason}"
+        return f"**{st.status}** (clients: {st.scene_clients})"
+
+    def update_status(self) -> None:
+        self.gui_status.content = self.status_text()
+        assign(self.gui_progress, float(np.clip(100 * self._state.learning_progress, 0.0, 100.0)))
+
+    def sync(self, session: SessionAPI, snap: Snapshot) -> None:
+        """Show the session's switches/gains/state in the GUI (changes from the API or other tabs)."""
+        now = time.time()
+
+        def free(handle: viser.GuiInputHandle[Any]) -> bool:
+            return now - handle.update_timestamp >= USER_EDIT_HOLD_S
+
+        with self._syncing():
+            for name, box in self.gui_switches.items():
+                on = bool(getattr(snap.switches, name))
+                if box.value != on and free(box):
+                    assign(box, on)
+            for field, slider in self.gui_gains.items():
+                gain = float(np.clip(getattr(snap.gains, field), slider.min, slider.max))
+                if not (abs(float(slider.value) - gain) <= 1e-9) and free(slider):  # NaN-safe
+                    assign(slider, gain)
+            joint = session.robot.joint_names[snap.history_joint]
+            if self.gui_joint.value != joint and free(self.gui_joint):
+                assign(self.gui_joint, joint)
+                self._good["joint"] = joint
+            if self.gui_translation.value != snap.vft_translation and free(self.gui_translation):
+                assign(self.gui_translation, snap.vft_translation)
+                self._good["translation"] = snap.vft_translation
+        self.gui_pause.label = "Resume" if snap.paused else "Pause"
+        self.gui_pause.icon = viser.Icon.PLAYER_PLAY if snap.paused else viser.Icon.PLAYER_PAUSE
+        self.gui_trajectory.label = "Start trajectory" if not snap.playing else "Stop trajectory"
+        self.gui_recording.label = "Stop recording" if snap.recording else "Start recording"
+        self.gui_status.content = self.status_text()
+        self.gui_metrics.content = metrics_text(session)
+
+    def update_plots(self, session: SessionAPI) -> None:
+        h = session.history()
+        if len(h.get("t_s", ())) < 2:
+            return
+        n = int(PLOT_SECONDS * 50)
+        t = np.asarray(h["t_s"][-n:], dtype=float)
+        e_abs = 1e3 * np.asarray(h["e_abs_m"][-n:], dtype=float)
+        e_rel = 1e3 * np.asarray(h["e_rel_m"][-n:], dtype=float)
+        applied = np.asarray(h["applied_n"][-n:], dtype=float).reshape(-1, 2)
+        estimated = np.asarray(h["estimated_n"][-n:], dtype=float).reshape(-1, 2)
+        terms = np.asarray(h["terms_joint"][-n:], dtype=float).reshape(-1, 3)
+        m = min(len(t), len(e_abs), len(e_rel), len(applied), len(estimated), len(terms))
+        t = t[-m:]
+        self.gui_plot_errors.data = (t, e_abs[-m:], e_rel[-m:])
+        self.gui_plot_forces.data = (t, applied[-m:, 0], applied[-m:, 1], estimated[-m:, 0], estimated[-m:, 1])
+        self.gui_plot_terms.data = (t, terms[-m:, 0], terms[-m:, 1], terms[-m:, 2])
+
+
+def metrics_text(session: SessionAPI) -> str:
+    """The metrics panel's Markdown."""
+    m = session.metrics()
+    loop = m["loop"]
+    lines = [
+        "| | |",
+        "|---|---|",
+        f"| e_abs / e_rel | {1e3 * m['e_abs_m']:.1f} / {1e3 * m['e_rel_m']:.1f} mm |",
+        f"| e_rel rotation | {np.rad2deg(m['e_rel_rot_rad']):.2f} deg |",
+        f"| applied L / R | {m['applied_n'][0]:.1f} / {m['applied_n'][1]:.1f} N |",
+        f"| estimated L / R | {m['estimated_n'][0]:.1f} / {m['estimated_n'][1]:.1f} N |",
+        f"| loop | {loop['rate_hz']:.0f} Hz, lag p50 {loop['lag_p50_ms']:.2f} / p99 {loop['lag_p99_ms']:.2f} ms |",
+        f"| overruns | {loop['overruns']:.0f} |",
+        f"| state | {'paused' if m['paused'] else 'running'}, trajectory {'on' if m['playing'] else 'off'} |",
+        f"| safety stop | {'**ACTIVE**' if m['safety_stop'] else 'no'} |",
+        f"| recording | {m['recording'] or '-'} |",
+    ]
+    events = session.recent_events(EVENTS_SHOWN)
+    if events:
+        lines.append("\n**Last events**\n")
+        lines += [f"- t={e.sim_t_s:.1f} s, {e.kind}: {e.message}" for e in reversed(events)]
+    return "\n".join(lines)

@@ -1,0 +1,209 @@
+"""MuJoCo to viser: a mesh per primitive geom, a frame per body, force arrows and the absolute frames.
+
+Everything is created once (``build_robot_nodes``); ``update_nodes`` only moves what exists, from one
+snapshot. Nothing here reads or writes the simulation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import trimesh
+import viser
+import viser.transforms as vtf
+
+from app.robot import ARMS, Arm
+from app.server.protocol import Snapshot
+
+#: Length of a force arrow per newton [m/N].
+FORCE_ARROW_M_PER_N = 0.01
+#: The estimated-force arrow is drawn this far beside the applied one (they are often equal) [m].
+ESTIMATED_ARROW_OFFSET_M = 0.03
+#: Forces below this magnitude hide their arrow [N].
+FORCE_HIDE_BELOW_N = 0.5
+APPLIED_RGB = (150, 40, 230)  # purple: distinct from the gizmo axes (red, green, blue)
+ESTIMATED_RGB = (0, 175, 175)  # teal
+ABS_FRAME_RGB = {"actual": (240, 200, 0), "desired": (60, 200, 90)}
+
+
+def force_arrow_points(
+    origin_m: np.ndarray, force_n: np.ndarray, m_per_n: float = FORCE_ARROW_M_PER_N, side_offset_m: float = 0.0
+) -> np.ndarray:
+    """Start and end of a force arrow drawn from a point.
+
+    Args:
+        origin_m: where the force acts [m, world], shape (3,).
+        force_n: the force [N, world], shape (3,).
+        m_per_n: arrow length per newton [m/N].
+        side_offset_m: shift of the whole arrow perpendicular to the force (and horizontal when
+            possible) [m], so that two arrows of nearly equal forces are drawn side by side.
+
+    Returns:
+        Array of shape (1, 2, 3) [m], as viser's ``add_arrows`` expects.
+    """
+    o = np.asarray(origin_m, dtype=float)
+    f = np.asarray(force_n, dtype=float)
+    if side_offset_m:
+        side = np.cross(f, (0.0, 0.0, 1.0))
+        if np.linalg.norm(side) < 1e-9 * max(1.0, float(np.linalg.norm(f))):
+            side = np.array([0.0, 1.0, 0.0])  # a vertical (or zero) force
+        o = o + side_offset_m * side / np.linalg.norm(side)
+    return np.stack([o, o + m_per_n * f])[None].astype(np.float32)
+
+
+def geom_mesh(geom_type: int, size: np.ndarray) -> trimesh.Trimesh | None:
+    """A triangle mesh of a MuJoCo primitive geom in its own frame (MuJoCo's size conventions).
+
+    Args:
+        geom_type: an ``mujoco.mjtGeom`` value.
+        size: the geom's ``geom_size`` row (half-sizes / radius, half-length) [m].
+
+    Returns:
+        The mesh, or None for types drawn otherwise (plane) or not drawn (mesh, height field).
+    """
+    g = mujoco.mjtGeom
+    if geom_type == g.mjGEOM_CAPSULE:
+        return trimesh.creation.capsule(height=2.0 * size[1], radius=size[0], count=[24, 12])
+    if geom_type == g.mjGEOM_CYLINDER:
+        return trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1], sections=32)
+    if geom_type == g.mjGEOM_BOX:
+        return trimesh.creation.box(extents=2.0 * np.asarray(size[:3]))
+    if geom_type == g.mjGEOM_SPHERE:
+        return trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    if geom_type == g.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        mesh.apply_scale(np.asarray(size[:3]))
+        return mesh
+    return None
+
+
+def geom_rgba(model: mujoco.MjModel, geom_id: int) -> np.ndarray:
+    """The colour of a geom (its material's when the geom keeps MuJoCo's default colour), RGBA in 0..1."""
+    rgba = np.array(model.geom_rgba[geom_id], dtype=float)
+    mat = int(model.geom_matid[geom_id])
+    if mat >= 0 and np.allclose(rgba, (0.5, 0.5, 0.5, 1.0)):
+        rgba = np.array(model.mat_rgba[mat], dtype=float)
+    return rgba
+
+
+def rgb255(rgba: np.ndarray) -> tuple[int, int, int]:
+    r, g, b = (round(255 * float(np.clip(c, 0.0, 1.0))) for c in rgba[:3])
+    return r, g, b
+
+
+def add_geom(scene: viser.SceneApi, model: mujoco.MjModel, g: int, path: str) -> None:
+    """Add one geom under path (a grid for a plane, a mesh for a primitive, nothing otherwise)."""
+    rgba = geom_rgba(model, g)
+    pos, quat = model.geom_pos[g], model.geom_quat[g]
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+        size = model.geom_size[g]
+        scene.add_grid(
+            path,
+            width=2.0 * float(size[0]),
+            height=2.0 * float(size[1]),
+            cell_size=0.25,
+            section_size=1.0,
+            plane_color=rgb255(rgba * 1.6),
+            plane_opacity=1.0,
+            position=pos,
+            wxyz=quat,
+        )
+        return
+    mesh = geom_mesh(int(model.geom_type[g]), model.geom_size[g])
+    if mesh is None:
+        return
+    scene.add_mesh_simple(
+        path,
+        np.asarray(mesh.vertices, dtype=np.float32),
+        np.asarray(mesh.faces, dtype=np.uint32),
+        color=rgb255(rgba),
+        opacity=float(rgba[3]) if rgba[3] < 1.0 else None,
+        position=pos,
+        wxyz=quat,
+    )
+
+
+@dataclass
+class RobotNodes:
+    """The scene nodes of the robot, created once.
+
+    Attributes:
+        body_frames: scene frame of every MuJoCo body that has geoms, by body name.
+        body_ids: MuJoCo body id of each frame.
+        arrows: the force arrows, by (arm, "applied" | "estimated").
+        abs_frames: the actual and desired absolute frames.
+    """
+
+    body_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
+    body_ids: dict[str, int] = field(default_factory=dict)
+    arrows: dict[tuple[Arm, str], viser.ArrowsHandle] = field(default_factory=dict)
+    abs_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
+    last_tick: int = -1
+
+
+def build_robot_nodes(scene: viser.SceneApi, model: mujoco.MjModel, snap: Snapshot) -> RobotNodes:
+    """Every body, geom, arrow and absolute frame of the scene, at the pose of snap."""
+    nodes = RobotNodes()
+    for b in range(model.nbody):
+        geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == b]
+        if not geoms:
+            continue
+        name = model.body(b).name
+        if b == 0:
+            parent = "/world"
+        else:
+            parent = f"/robot/{name}"
+            nodes.body_frames[name] = scene.add_frame(
+                parent, show_axes=False, position=snap.body_pos[b], wxyz=snap.body_quat[b]
+            )
+            nodes.body_ids[name] = b
+        for g in geoms:
+            add_geom(scene, model, g, f"{parent}/{model.geom(g).name or f'geom{g}'}")
+    for arm in ARMS:
+        for kind, rgb in (("applied", APPLIED_RGB), ("estimated", ESTIMATED_RGB)):
+            nodes.arrows[(arm, kind)] = scene.add_arrows(
+                f"/{arm}/force/{kind}",
+                np.zeros((1, 2, 3), dtype=np.float32),
+                rgb,
+                shaft_radius=0.006,
+                head_radius=0.016,
+                head_length=0.035,
+                visible=False,
+            )
+    for kind, colour in ABS_FRAME_RGB.items():
+        nodes.abs_frames[kind] = scene.add_frame(
+            f"/abs/{kind}", axes_length=0.12, axes_radius=0.005, origin_color=colour, visible=False
+        )
+    return nodes
+
+
+def update_nodes(nodes: RobotNodes, snap: Snapshot, show_abs_frames: bool) -> None:
+    """Move the bodies, arrows and (when shown) absolute frames to snap (nothing when it is not new)."""
+    if snap.tick == nodes.last_tick:
+        return
+    nodes.last_tick = snap.tick
+    for name, frame in nodes.body_frames.items():
+        b = nodes.body_ids[name]
+        frame.position = snap.body_pos[b]
+        frame.wxyz = snap.body_quat[b]
+    for i, arm in enumerate(ARMS):
+        for kind, forces, offset in (
+            ("applied", snap.applied_n, 0.0),
+            ("estimated", snap.estimated_n, ESTIMATED_ARROW_OFFSET_M),
+        ):
+            arrow = nodes.arrows[(arm, kind)]
+            show = float(np.linalg.norm(forces[i])) >= FORCE_HIDE_BELOW_N
+            if show:
+                arrow.points = force_arrow_points(snap.tcp_m[i], forces[i], side_offset_m=offset)
+            arrow.visible = show
+    if show_abs_frames:
+        for kind, (p, R) in (("actual", snap.abs_pose), ("desired", snap.abs_pose_d)):
+            nodes.abs_frames[kind].position = p
+            nodes.abs_frames[kind].wxyz = vtf.SO3.from_matrix(R).wxyz
+
+
+def set_abs_frames_visible(nodes: RobotNodes, visible: bool) -> None:
+    for frame in nodes.abs_frames.values():
+        frame.visible = visible

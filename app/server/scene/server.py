@@ -1,0 +1,212 @@
+"""The viser server of the live scene: its lifecycle and the update loop.
+
+``SceneServer(state, host, port).start()`` opens a viser server. While ``state.session`` is None (the
+CMP is still being learned) it shows the status and the learning progress only; as soon as the
+session appears it builds, once, the robot nodes (app.server.scene.meshes) and the control panel
+(app.server.scene.gui), and gives every client its force handles (app.server.scene.handles). An
+update thread then pushes poses at about 40 Hz and keeps the GUI in sync with the session a few
+times per second. Nothing is created in the update loop.
+
+The session is only ever driven through ``session.submit`` and read through ``session.snapshot``,
+``session.history``, ``session.metrics`` and ``session.recent_events``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import viser
+
+from app.server.scene.gui import SceneGui
+from app.server.scene.handles import ForceHandles
+from app.server.scene.meshes import RobotNodes, build_robot_nodes, set_abs_frames_visible, update_nodes
+from app.server.session import SessionAPI
+from app.server.state import ServerState
+
+log = logging.getLogger(__name__)
+
+UPDATE_HZ = 40.0  # poses, arrows, handles, drag refresh
+GUI_SYNC_HZ = 5.0  # GUI values, metrics text, status
+PLOT_HZ = 4.0
+CAMERA_POSITION_M = (1.65, -1.05, 1.0)
+CAMERA_LOOK_AT_M = (0.45, 0.12, 0.22)
+#: What may go wrong in one update of the scene (a client leaving mid-send, a session restarting).
+SCENE_ERRORS = (RuntimeError, ValueError, KeyError, OSError)
+
+
+class SceneServer:
+    """The viser scene of the live session (see the module docstring).
+
+    Args:
+        state: the server's shared state; ``state.session`` may still be None when started.
+        host: interface to listen on (loopback: the main port proxies it, see app.server.proxy).
+        port: TCP port; 0 lets the OS choose one.
+
+    Attributes:
+        handles: every client's force handles and spring stiffness.
+        gui: the shared control panel.
+        nodes: the robot's scene nodes (after the build).
+    """
+
+    def __init__(self, state: ServerState, host: str, port: int) -> None:
+        self._state = state
+        self._host = host
+        self._port = port
+        self._server: viser.ViserServer | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._built = threading.Event()
+        self._lock = threading.RLock()
+        self.handles = ForceHandles(state)
+        self.gui = SceneGui(state, self._set_frames_visible)
+        self.nodes = RobotNodes()
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    @property
+    def server(self) -> viser.ViserServer:
+        """The running viser server (RuntimeError before start)."""
+        if self._server is None:
+            raise RuntimeError("the scene server is not started")
+        return self._server
+
+    @property
+    def built(self) -> bool:
+        """Whether the robot scene and the GUI have been built (the session appeared)."""
+        return self._built.is_set()
+
+    def wait_built(self, timeout_s: float) -> bool:
+        """Block until the scene is built or timeout_s [s] passed; returns whether it is built."""
+        return self._built.wait(timeout_s)
+
+    def start(self) -> int:
+        """Start the viser server and the update thread.
+
+        Returns:
+            The port the server listens on (also stored in ``state.viser_port``).
+
+        Raises:
+            RuntimeError: already started, or the requested port is busy (viser would silently take
+                the next free one; this refuses instead, after stopping that server).
+        """
+        if self._server is not None:
+            raise RuntimeError("the scene server is already started")
+        server = viser.ViserServer(host=self._host, port=self._port, verbose=False)
+        real_port = server.get_port()
+        if self._port != 0 and real_port != self._port:
+            server.stop()
+            raise RuntimeError(
+                f"port {self._port} is busy (viser would have used {real_port} instead); "
+                "free it or choose another port for the 3D scene"
+            )
+        self._server = server
+        server.initial_camera.position = CAMERA_POSITION_M
+        server.initial_camera.look_at = CAMERA_LOOK_AT_M
+        server.initial_camera.up = (0.0, 0.0, 1.0)
+        server.on_client_connect(self._on_client_connect)
+        server.on_client_disconnect(self._on_client_disconnect)
+        self.gui.build_status(server.gui)
+        if self._state.session is not None:
+            self._build(self._state.session)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="scene-update", daemon=True)
+        self._thread.start()
+        self._state.viser_port = real_port
+        return real_port
+
+    def stop(self) -> None:
+        """Release every client's handle force, stop the update thread and the viser server."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self.handles.release_all()
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+        with self._lock:  # a later start() builds everything anew on its new server
+            self._built.clear()
+            self.nodes = RobotNodes()
+            self.gui.clear()
+        self._state.viser_port = None
+        self._state.scene_clients = 0
+
+    # -- clients -----------------------------------------------------------------------------------
+    def _on_client_connect(self, client: viser.ClientHandle) -> None:
+        """Count the client and give it its own handles (once the scene is built)."""
+        self._count_clients()
+        session = self._state.session
+        with self._lock:
+            if not self._built.is_set() or self.handles.has(client.client_id):
+                return
+            tcp = session.snapshot().tcp_m if session is not None else np.zeros((2, 3))
+            try:
+                self.handles.connect(client, tcp)
+            except SCENE_ERRORS as exc:
+                log.warning("setting up scene client %d failed: %s", client.client_id, exc)
+        if client.client_id not in self.server.get_clients():  # it left while we were adding
+            self.handles.on_disconnect(client.client_id)
+
+    def _on_client_disconnect(self, client: viser.ClientHandle) -> None:
+        self.handles.on_disconnect(client.client_id)
+        self._count_clients()
+
+    def _count_clients(self) -> None:
+        if self._server is not None:
+            self._state.scene_clients = len(self._server.get_clients())
+
+    # -- building ----------------------------------------------------------------------------------
+    def _build(self, session: SessionAPI) -> None:
+        """Create every scene node and GUI element, once."""
+        with self._lock:
+            if self._built.is_set():
+                return
+            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, session.snapshot())
+            self.gui.build(self.server.gui, session)
+            self._built.set()
+        for client in self.server.get_clients().values():
+            self._on_client_connect(client)
+
+    def _set_frames_visible(self, visible: bool) -> None:
+        set_abs_frames_visible(self.nodes, visible)
+
+    # -- the update loop ---------------------------------------------------------------------------
+    def _run(self) -> None:
+        period = 1.0 / UPDATE_HZ
+        next_gui = next_plot = 0.0
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                session = self._state.session
+                if session is None or not self._built.is_set():
+                    if session is not None:
+                        self._build(session)
+                    elif t0 >= next_gui:  # still learning: the status only
+                        self.gui.update_status()
+                        next_gui = t0 + 1.0 / GUI_SYNC_HZ
+                else:
+                    self._update(session, t0 >= next_gui, t0 >= next_plot)
+                    if t0 >= next_gui:
+                        next_gui = t0 + 1.0 / GUI_SYNC_HZ
+                    if t0 >= next_plot:
+                        next_plot = t0 + 1.0 / PLOT_HZ
+            except SCENE_ERRORS as exc:
+                log.warning("scene update failed: %s: %s", type(exc).__name__, exc)
+                self._stop.wait(1.0)
+            self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
+
+    def _update(self, session: SessionAPI, gui: bool, plots: bool) -> None:
+        snap = session.snapshot()
+        self.handles.refresh(snap)
+        server = self.server
+        with server.atomic():
+            update_nodes(self.nodes, snap, bool(self.gui.gui_show_frames.value))
+            connected = set(server.get_clients())  # a leaving client is dropped there before our callback
+            for gizmo, i in self.handles.idle_gizmos(connected):
+                gizmo.position = snap.tcp_m[i]
+        if gui:
+            self.gui.sync(session, snap)
+        if plots:
+            self.gui.update_plots(session)
