@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -16,8 +17,11 @@ import pytest
 from serving import serve_command
 
 from app.errors import DivergenceError
+from app.learning import cmp_filename
 from app.loadtest import free_port
+from app.robot import Robot
 from app.server.protocol import SetHandleForce
+from app.server.remote import SessionProcess
 from app.server.runlog import RunStore
 from app.server.session import LiveSession, log_columns
 from app.server.state import ServerState
@@ -89,8 +93,6 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
 
 
 def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from app.learning import cmp_filename
-
     data = tmp_path / "data"
     data.mkdir()
     short_cmp[0].save(data / cmp_filename(2.5, False))  # no learning at start-up
@@ -120,9 +122,42 @@ def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:
     assert broken == []
     assert len(runs) == 1
     rows = list(csv.reader(io.StringIO(store.complete_csv_bytes(runs[0]["run_id"]).decode())))
-    from app.robot import Robot
-
     assert rows[0] == log_columns(Robot())
     assert len(rows) - 1 >= 100  # 2 s at 100 rows/s, minus at most the last flush window
     assert all(len(r) == len(rows[0]) for r in rows)
     assert all(np.isfinite(float(v)) for v in rows[-1])
+
+
+# -- the loop process (app.server.remote) ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def remote(robot: Robot, short_cmp, tmp_path_factory: pytest.TempPathFactory) -> Iterator[SessionProcess]:  # type: ignore[no-untyped-def]
+    """A supervised loop process on the short CMP (shared: it takes a few seconds to start)."""
+    data = tmp_path_factory.mktemp("remote")
+    path = data / cmp_filename(2.5, False)
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(data / "runs"))
+    proc.start()
+    yield proc
+    proc.stop()
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_300_events_from_the_loop_process_all_arrive_in_order(remote: SessionProcess) -> None:
+    """The web side used to forward events by comparing lengths of a 200-long deque: after the 200th,
+    nothing more arrived. Events are numbered now."""
+    first = remote.events.last_seq
+    for i in range(300):
+        remote.submit(SetHandleForce(f"c{i}", "middle", (1.0, 0.0, 0.0)))  # refused: one event each
+    assert wait_for(lambda: len(remote.events_after(first)) >= 300, 10.0)
+    events = remote.events_after(first)
+    assert [e.kind for e in events] == ["command_error"] * 300
+    assert [e.seq for e in events] == list(range(first + 1, first + 301))
+    assert remote.health().ready
