@@ -243,7 +243,7 @@
       const f = ev.target.elements;
       try {
         if (ui.recording) {
-          const r = await api("POST", "/api/runs/stop");
+          const r = await api("POST", "/api/runs/stop", { run_id: ui.recording });
           say(r.run_id ? `stopped ${r.run_id} (${r.meta ? r.meta.rows : "?"} rows)` : "nothing was recording", "ok");
           ui.recording = null;
         } else {
