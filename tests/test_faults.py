@@ -2,27 +2,31 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
+import json
 import os
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 import pytest
 from serving import serve_command
 
-from app.errors import DivergenceError
+from app.errors import DivergenceError, StorageError, UnknownNameError
 from app.learning import cmp_filename
 from app.loadtest import free_port
 from app.robot import Robot
-from app.server.protocol import SetHandleForce
+from app.server.protocol import SetHandleForce, StartRecording
 from app.server.remote import SessionProcess
-from app.server.runlog import RunStore
+from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
 from app.server.session import LiveSession, log_columns
 from app.server.state import ServerState
 
@@ -161,3 +165,216 @@ def test_300_events_from_the_loop_process_all_arrive_in_order(remote: SessionPro
     assert [e.kind for e in events] == ["command_error"] * 300
     assert [e.seq for e in events] == list(range(first + 1, first + 301))
     assert remote.health().ready
+
+
+# -- the run-log writer: a disk that fills up or turns read-only never freezes the loop -------------
+@pytest.fixture()
+def tmpfs(tmp_path: Path) -> Iterator[Path]:
+    """A 2 MiB tmpfs (the faulty disk of the finding); skipped where mounting is not permitted."""
+    mnt = tmp_path / "tmpfs"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode(errors='replace').strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def live_on(folder: Path, robot: Robot, short_cmp, short_reference, **limits: Any) -> LiveSession:  # type: ignore[no-untyped-def]
+    runs = RunStore(folder / "runs", RunLimits(**limits))
+    return LiveSession(robot, short_cmp[0], runs, reference=short_reference, limits=runs.limits)
+
+
+def start_recording(session: LiveSession, decimation: int) -> str:
+    seq = session.submit(StartRecording(decimation, "fault test"))
+    assert wait_for(lambda: session.result(seq) is not None, 2.0)
+    result = session.result(seq)
+    assert result is not None and result.ok, result
+    assert result.run_id is not None
+    return result.run_id
+
+
+def test_a_full_disk_ends_the_recording_with_truthful_metadata_and_the_loop_goes_on(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=1)  # about 1.2 MB/s: the 2 MiB fill in ~2 s
+        ages = []
+        deadline = time.monotonic() + 15.0
+        while session.snapshot().recording == run_id and time.monotonic() < deadline:
+            ages.append(session.health().last_tick_age_s or 0.0)
+            time.sleep(0.02)
+        assert session.snapshot().recording is None, "the recording did not end on a full disk"
+        assert max(ages) < 0.5 and session.health().ready  # the loop never stalled
+        ticks = session.stats.ticks
+        time.sleep(0.3)
+        assert session.stats.ticks - ticks > 100  # and it goes on
+        events = [e for e in session.events_after(0) if e.kind == "recording_error"]
+        assert events and run_id in events[-1].message and "No space" in events[-1].message
+        meta = json.loads((tmpfs / "runs" / f"{run_id}.json").read_text())
+        data = (tmpfs / "runs" / f"{run_id}.csv").read_bytes()
+        assert meta["status"] == "error" and "No space" in meta["error"] and meta["stopped_utc"]
+        assert meta["rows"] == data.count(b"\n") - 1 > 100  # what the file holds, not what was queued
+        assert meta["dropped_rows"] >= 0 and meta["bytes"] == data.rfind(b"\n") + 1
+    finally:
+        session.stop()
+
+
+def test_a_disk_filled_by_someone_else_ends_the_recording_within_a_second(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=10)
+        time.sleep(0.5)
+        with (tmpfs / "filler").open("wb", buffering=0) as filler, contextlib.suppress(OSError):
+            for _ in range(4096):  # at most 4 GiB; the 2 MiB tmpfs is full long before
+                filler.write(b"x" * 1024)
+        t0 = time.monotonic()
+        assert wait_for(lambda: session.snapshot().recording is None, 3.0)
+        assert time.monotonic() - t0 < 1.0 + 0.1  # + one snapshot period and the polling
+        errors = [e for e in session.events_after(0) if e.kind == "recording_error"]
+        assert errors and run_id in errors[-1].message
+        assert session.health().ready
+        meta = json.loads((tmpfs / "runs" / f"{run_id}.json").read_text())
+        assert meta["status"] == "error" and meta["stopped_utc"]  # written over itself in place
+    finally:
+        session.stop()
+
+
+def test_a_read_only_folder_refuses_to_start_a_recording(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)
+    seq = session.submit(StartRecording(10, "on a read-only folder"))
+    session.tick()
+    refused = session.result(seq)
+    assert refused is not None and not refused.ok and refused.reason == "storage"
+    assert "Read-only" in refused.detail and str(tmpfs) not in refused.detail  # no server paths
+    assert session.snapshot().recording is None
+    session.tick()  # and the loop goes on
+    assert any(e.kind == "recording_error" for e in session.events_after(0))
+
+
+CAPS = [({"max_bytes": 60_000}, "size cap"), ({"max_duration_s": 0.5}, "duration cap")]
+
+
+@pytest.mark.parametrize(("limits", "ended"), CAPS)
+def test_a_recording_ends_at_its_cap(  # type: ignore[no-untyped-def]
+    tmp_path: Path, robot: Robot, short_cmp, short_reference, limits: dict[str, Any], ended: str
+) -> None:
+    session = live_on(tmp_path, robot, short_cmp, short_reference, min_free_bytes=0, **limits)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=1)
+        assert wait_for(lambda: session.snapshot().recording is None, 5.0)
+        time.sleep(0.1)
+        meta = json.loads((tmp_path / "runs" / f"{run_id}.json").read_text())
+        assert meta["status"] == "capped" and meta["ended"].startswith(ended) and meta["stopped_utc"]
+        data = (tmp_path / "runs" / f"{run_id}.csv").read_bytes()
+        assert meta["rows"] == data.count(b"\n") - 1 and meta["bytes"] == len(data)
+        if "max_bytes" in limits:
+            assert limits["max_bytes"] <= meta["bytes"] < limits["max_bytes"] + 2000  # at most one row more
+        assert any(e.kind == "recording" and ended in e.message for e in session.events_after(0))
+    finally:
+        session.stop()
+
+
+def test_too_little_free_space_refuses_to_start(tmp_path: Path, robot: Robot, short_cmp, short_reference) -> None:  # type: ignore[no-untyped-def]
+    session = live_on(tmp_path, robot, short_cmp, short_reference, min_free_bytes=1 << 60)
+    seq = session.submit(StartRecording(10))
+    session.tick()
+    result = session.result(seq)
+    assert result is not None and not result.ok and result.reason == "storage" and "free" in result.detail
+    assert session.snapshot().recording is None and not list((tmp_path / "runs").iterdir())
+
+
+def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
+    """The writer thread stalls (a hung disk): append and stop stay non-blocking, rows are dropped and counted."""
+    store = RunStore(tmp_path / "runs", RunLimits(min_free_bytes=0))
+    rec = RunRecorder(store, ["a", "b"], {}, 1, store.limits)
+    gate = threading.Event()
+    real_write = rec._csv.write
+
+    def stuck_write(text: str) -> int:
+        gate.wait(10.0)
+        return real_write(text)
+
+    rec._csv.write = stuck_write  # type: ignore[method-assign]
+    row = np.array([1.0, 2.0])
+    worst = 0.0
+    for _ in range(QUEUE_ROWS + 2000):
+        t0 = time.perf_counter()
+        rec.append(row)
+        worst = max(worst, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    rec.stop()
+    assert time.perf_counter() - t0 < 0.01 and worst < 0.01
+    gate.set()
+    meta = rec.join(10.0)
+    assert meta["dropped_rows"] >= 2000 - 1 and meta["rows"] + meta["dropped_rows"] == QUEUE_ROWS + 2000
+    assert meta["status"] == "stopped" and meta["stopped_utc"]
+
+
+# -- bad files never become 500s -------------------------------------------------------------------
+def test_broken_run_metadata_is_listed_as_broken_and_never_served(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs")
+    good = "run-20260101-000000-aaaaaa"
+    (store.folder / f"{good}.json").write_text(json.dumps({"run_id": good, "rows": 3, "columns": ["t_s"]}))
+    (store.folder / f"{good}.csv").write_text("t_s\n0\n1\n2\n")
+    broken = {
+        "run-20260101-000001-bbbbbb": '{"run_id": "run-20260101-000001-bbbbbb", "rows": "many"}',  # wrong type
+        "run-20260101-000002-cccccc": "{not json",
+        "run-20260101-000003-dddddd": '{"run_id": "run-20990101-000000-ffffff"}',  # another run's id
+        "run-20260101-000004-eeeeee": "[1, 2]",
+    }
+    for run_id, text in broken.items():
+        (store.folder / f"{run_id}.json").write_text(text)
+    runs, bad = store.listing()
+    assert [r["run_id"] for r in runs] == [good]
+    assert sorted(b.name for b in bad) == sorted(f"{r}.json" for r in broken)
+    for run_id in broken:
+        with pytest.raises(StorageError) as err:
+            store.meta(run_id)
+        assert str(tmp_path) not in str(err.value)
+    with pytest.raises(UnknownNameError) as missing:
+        store.meta("run-20260101-000009-999999")
+    assert good not in str(missing.value)  # a 404 lists no other run ids
+
+
+def test_runs_are_found_through_the_index_not_a_scan(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs")
+    for i in range(3000):
+        run_id = f"run-20260101-{i // 60:04d}{i % 60:02d}-abcdef"
+        (store.folder / f"{run_id}.json").write_text(json.dumps({"run_id": run_id, "rows": i}))
+    assert len(store.listing()[0]) == 3000
+    t0 = time.perf_counter()
+    for _ in range(40):  # the finding: 40 lookups of unknown runs took 32 s
+        with pytest.raises(UnknownNameError):
+            store.meta("run-20260101-999999-000000")
+    assert time.perf_counter() - t0 < 0.5
+    t0 = time.perf_counter()
+    store.listing()  # nothing changed: no file is parsed again
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_retention_keeps_the_newest_runs(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs", RunLimits(keep_runs=3, min_free_bytes=0))
+    for i in range(6):
+        run_id = f"run-20260101-00000{i}-abcdef"
+        (store.folder / f"{run_id}.json").write_text(json.dumps({"run_id": run_id}))
+        (store.folder / f"{run_id}.csv").write_text("t_s\n")
+    deleted = store.prune(keep="run-20260101-000000-abcdef")  # the oldest is the one recording
+    assert len(deleted) == 3 and "run-20260101-000000-abcdef" not in deleted
+    assert [r["run_id"] for r in store.listing()[0]] == [
+        "run-20260101-000005-abcdef",
+        "run-20260101-000004-abcdef",
+        "run-20260101-000000-abcdef",
+    ]
+    assert not (store.folder / "run-20260101-000001-abcdef.csv").exists()

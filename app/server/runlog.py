@@ -17,6 +17,7 @@ unreadable metadata files as broken instead of failing, and applies the retentio
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -233,17 +234,25 @@ class RunStore:
         with self._lock:
             self._refresh()
             ids = sorted(self._index, reverse=True)  # newest first (ids start with the UTC time)
-        deleted, total = [], 0
-        for n, run_id in enumerate(ids):
-            csv_size = 0
+        def size(run_id: str) -> int:
             with contextlib.suppress(OSError):
-                csv_size = self.csv_path(run_id).stat().st_size
-            total += csv_size
-            if run_id != keep and (n >= self.limits.keep_runs or total > self.limits.keep_bytes):
-                for path in (self.csv_path(run_id), self.meta_path(run_id)):
-                    with contextlib.suppress(FileNotFoundError):
-                        path.unlink()
-                deleted.append(run_id)
+                return self.csv_path(run_id).stat().st_size
+            return 0
+
+        kept = 1 if keep in ids else 0  # the run being recorded always stays, and counts first
+        total = size(keep) if keep in ids else 0
+        deleted = []
+        for run_id in ids:
+            if run_id == keep:
+                continue
+            total += size(run_id)
+            if kept < self.limits.keep_runs and total <= self.limits.keep_bytes:
+                kept += 1
+                continue
+            for path in (self.csv_path(run_id), self.meta_path(run_id)):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+            deleted.append(run_id)
         if deleted:
             log.info("retention: deleted %d old runs", len(deleted))
         return deleted
@@ -272,10 +281,33 @@ def _check_meta(run_id: str, meta: Any) -> str | None:
     return None
 
 
+#: Spaces kept at the end of a metadata file, so that its final version can be written over it in
+#: place when the disk is full (JSON ignores trailing whitespace).
+META_RESERVE_BYTES = 1024
+
+
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Write a metadata file: a new file moved into place; on a full disk, over the old one in place.
+
+    Raises:
+        OSError: neither worked (a read-only folder, or a disk full before the first version).
+    """
+    text = json.dumps(data, indent=1).encode()
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    try:
+        tmp.write_bytes(text + b" " * META_RESERVE_BYTES)
+        os.replace(tmp, path)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        with path.open("r+b") as f:  # the blocks of the old version are reused: nothing to allocate
+            size = f.seek(0, os.SEEK_END)
+            if len(text) > size:
+                raise
+            f.seek(0)
+            f.write(text + b" " * (size - len(text)))
 
 
 class RunRecorder:
@@ -389,7 +421,20 @@ class RunRecorder:
         finally:
             with contextlib.suppress(OSError):  # the buffer may not fit on a full disk
                 self._csv.close()
+            if status == "error":
+                self._count_rows_on_disk()
             self._finish(status)
+
+    def _count_rows_on_disk(self) -> None:
+        """After a write error: the rows that really are in the file (buffered ones were lost)."""
+        try:
+            data = self.store.csv_path(self.run_id).read_bytes()
+        except OSError:
+            return
+        lost = self.rows_written - max(data.count(b"\n") - 1, 0)
+        self.rows_written -= lost
+        self._dropped += lost
+        self.bytes_written = data.rfind(b"\n") + 1
 
     def _write_rows(self) -> RunStatus:
         last_flush = time.monotonic()
