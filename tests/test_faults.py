@@ -24,8 +24,8 @@ from app.errors import DivergenceError, StorageError, UnknownNameError
 from app.learning import cmp_filename
 from app.loadtest import free_port
 from app.robot import Robot
-from app.server.protocol import SetHandleForce, StartRecording
-from app.server.remote import SessionProcess
+from app.server.protocol import SetHandleForce, StartRecording, StopRecording
+from app.server.remote import HUNG_S, SessionProcess
 from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
 from app.server.session import LiveSession, log_columns
 from app.server.state import ServerState
@@ -378,3 +378,139 @@ def test_retention_keeps_the_newest_runs(tmp_path: Path) -> None:
         "run-20260101-000000-abcdef",
     ]
     assert not (store.folder / "run-20260101-000001-abcdef.csv").exists()
+
+
+# -- supervision: a dead or stalled loop process --------------------------------------------------
+def test_a_killed_loop_process_is_restarted_and_its_recording_marked(remote: SessionProcess) -> None:
+    old_pid, restarts = remote.pid, remote.restart_count
+    assert old_pid is not None
+    seq = remote.submit(StartRecording(10, "killed"))
+    assert wait_for(lambda: remote.result(seq) is not None, 3.0)
+    result = remote.result(seq)
+    assert result is not None and result.ok and result.run_id
+    assert wait_for(lambda: remote.snapshot().recording == result.run_id, 2.0)
+    time.sleep(0.5)
+    os.kill(old_pid, signal.SIGKILL)
+    assert wait_for(lambda: not remote.health().ready, 1.0)  # health tells the truth at once
+    assert remote.health().state in ("dead", "restarting")
+    assert wait_for(lambda: remote.health().ready, 60.0), remote.health()
+    assert remote.pid != old_pid and remote.restart_count == restarts + 1
+    assert remote.snapshot().recording is None  # the new loop runs its CMP afresh
+    kinds = [e.kind for e in remote.events_after(0)]
+    assert "loop_restart" in kinds and "recording_error" in kinds
+    meta = remote.runs.meta(result.run_id)
+    assert meta["status"] == "interrupted" and meta["stopped_utc"] and "died" in meta["ended"]
+    data = remote.runs.complete_csv_bytes(result.run_id)
+    assert meta["rows"] == data.count(b"\n") - 1 > 0
+    seq = remote.submit(StartRecording(10, "after the restart"))  # and it takes commands again
+    assert wait_for(lambda: remote.result(seq) is not None, 3.0)
+    after = remote.result(seq)
+    assert after is not None and after.ok and after.run_id
+    stop = remote.submit(StopRecording(after.run_id))
+    assert wait_for(lambda: remote.result(stop) is not None, 3.0)
+
+
+def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess) -> None:
+    pid, restarts = remote.pid, remote.restart_count
+    assert pid is not None and remote.health().ready
+    os.kill(pid, signal.SIGSTOP)  # alive, but it does not tick any more
+    try:
+        assert wait_for(lambda: remote.health().state == "stalled", 1.5), remote.health()
+        health = remote.health()
+        assert not health.ready and health.reason and "not ticked" in health.reason
+        assert wait_for(lambda: remote.restart_count == restarts + 1, HUNG_S + 5.0)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
+    assert wait_for(lambda: remote.health().ready, 60.0)
+    assert remote.pid != pid
+
+
+def test_restarts_are_bounded(robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    import app.server.remote as remote_module
+
+    monkeypatch.setattr(remote_module, "MAX_RESTARTS", 1)
+    path = tmp_path / cmp_filename(2.5, False)
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(tmp_path / "runs"))
+    proc.start()
+    try:
+        first = proc.pid
+        assert first is not None
+        os.kill(first, signal.SIGKILL)
+        assert wait_for(lambda: proc.health().ready and proc.pid != first, 60.0)
+        second = proc.pid
+        assert second is not None
+        os.kill(second, signal.SIGKILL)
+        assert wait_for(lambda: proc.health().state == "failed", 5.0)
+        health = proc.health()
+        assert not health.ready and health.reason and "not restarted again" in health.reason
+        assert proc.restart_count == 1
+        assert any(e.kind == "loop_failed" for e in proc.events_after(0))
+    finally:
+        proc.stop()
+
+
+def child_pids(pid: int) -> list[int]:
+    """The processes whose parent is pid (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                found.append(int(stat.parent.name))
+    return found
+
+
+def is_running(pid: int) -> bool:
+    """Whether pid exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_the_loop_process_dies_with_a_killed_server_even_with_a_full_pipe(short_cmp, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    data = tmp_path / "data"
+    data.mkdir()
+    short_cmp[0].save(data / cmp_filename(2.5, False))
+    port, viser_port = free_port(), free_port()
+    proc = subprocess.Popen(
+        serve_command(port, viser_port, data), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5.0)
+        assert wait_for(lambda: _health(client).get("ready") is True, 60.0)
+        run_id = client.post("/api/runs/start", json={"decimation": 10}).json()["run_id"]
+        loops = [p for p in child_pids(proc.pid) if "control-loop" in _cmdline(p) or _is_python(p)]
+        assert loops, "no loop process found"
+        os.kill(proc.pid, signal.SIGSTOP)  # nobody reads the loop's output pipe any more: it fills
+        time.sleep(2.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        assert wait_for(lambda: not any(is_running(p) for p in loops), 5.0), "the loop process outlived the server"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    meta = json.loads((data / "runs" / f"{run_id}.json").read_text())
+    assert meta["stopped_utc"] and "server" in meta["ended"]  # it closed its recording on the way out
+
+
+def _health(client: httpx.Client) -> dict[str, Any]:
+    try:
+        out: dict[str, Any] = client.get("/api/health").json()
+    except httpx.HTTPError:
+        return {}
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _is_python(pid: int) -> bool:
+    return "multiprocessing" in _cmdline(pid)

@@ -61,23 +61,23 @@ PR_SET_PDEATHSIG = 1
 log = logging.getLogger(__name__)
 
 
-class _ParentGone(SystemExit):
-    """Raised in the child by SIGTERM (its parent died, or someone asked it to end)."""
+#: Set in the child by SIGTERM (its parent died, or someone asked it to end); the publishing loop
+#: checks it at least every PUBLISH_S. A flag, not an exception: it must not cut a shutdown short.
+_terminate = threading.Event()
 
 
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
-    raise _ParentGone(0)
+    _terminate.set()
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """In a child: get SIGTERM when the parent's spawning thread dies; exit now if it is already gone."""
+def die_with_parent(parent_pid: int) -> bool:
+    """In a child: get SIGTERM when the parent's spawning thread dies; False if the parent is already gone."""
     libc_name = ctypes.util.find_library("c")
     if libc_name is not None:
         libc = ctypes.CDLL(libc_name, use_errno=True)
         if libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
             log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d); relying on parent polling", ctypes.get_errno())
-    if os.getppid() != parent_pid:  # died before prctl took effect
-        raise _ParentGone(0)
+    return os.getppid() == parent_pid  # it may have died before prctl took effect
 
 
 def _child(
@@ -94,11 +94,8 @@ def _child(
     signal.signal(signal.SIGTERM, _on_sigterm)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the server stops us
     out.cancel_join_thread()  # exiting never waits for the pipe to drain
-    try:
-        die_with_parent(parent_pid)
+    if die_with_parent(parent_pid):
         _serve_loop(cmp_path, runs_folder, load_kg, redundant, limits, parent_pid, commands, out)
-    except _ParentGone:
-        pass
     os._exit(0)  # skip multiprocessing's exit handlers: nothing may block the exit
 
 
@@ -124,8 +121,9 @@ def _serve_loop(
     reason = "stopped"
     try:
         while True:
-            if os.getppid() != parent_pid:
-                reason = "the server process died"
+            if os.getppid() != parent_pid or _terminate.is_set():
+                orphan = os.getppid() != parent_pid
+                reason = "the server process died" if orphan else "SIGTERM (the server died or ended it)"
                 return
             deadline = time.monotonic() + PUBLISH_S
             while (left := deadline - time.monotonic()) > 0:
@@ -150,9 +148,6 @@ def _serve_loop(
                 sent_event = events[-1].seq if events else sent_event
                 sent_result = results[-1].seq if results else sent_result
             n += 1
-    except _ParentGone:
-        reason = "the server process died"
-        raise
     finally:
         session.stop(reason)
 
@@ -197,6 +192,7 @@ class SessionProcess:
         self._restarts: list[float] = []
         self._failed: str | None = None
         self._restarting = False
+        self._published = False
         self.restart_count = 0
 
     # -- lifecycle ---------------------------------------------------------------------------------
@@ -227,7 +223,7 @@ class SessionProcess:
         if self._failed is not None:
             return LoopHealth(False, "failed", self._failed, None)
         alive = self._proc is not None and self._proc.is_alive()
-        if not alive and self._restarting:
+        if self._restarting or (alive and not self._published):
             return LoopHealth(False, "restarting", "the control loop died and is being restarted", None)
         last = float(self.stats.last.get("last_tick_monotonic", 0.0))
         return loop_health(alive, last, time.monotonic())
@@ -258,9 +254,10 @@ class SessionProcess:
     def _supervise(self) -> None:
         """Spawn, read, watch, restart (the thread the child's PR_SET_PDEATHSIG is tied to)."""
         while not self._stopping.is_set():
+            self._published = False
+            self.stats.last = {}
             proc, commands, out = self._spawn()
             self._proc = proc
-            self._restarting = False
             cause = self._read_until_gone(proc, out)
             if cause is None:  # asked to stop
                 self._shutdown(proc, commands)
@@ -293,6 +290,8 @@ class SessionProcess:
     def _take(self, message: Published) -> None:
         self._snapshot = message.snapshot
         self.stats.last = message.loop
+        self._published = True
+        self._restarting = False
         self._last_publish = time.monotonic()
         for e in message.events:
             self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
