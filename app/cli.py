@@ -122,13 +122,90 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
 
-    p = sub.add_parser("serve", help="the live demo")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=port, default=8000)
-    p.add_argument("--viser-port", type=port, default=8080)
-    p.add_argument("--data", default=None)
-    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+    add_serve_parser(sub)
     return parser
+
+
+# -- serve -----------------------------------------------------------------------------------------
+def bind_host(text: str) -> str:
+    """argparse type: an address to bind (a name or an IP literal, no port or scheme)."""
+    if not text or any(c in text for c in "/ @?#") or len(text) > 253:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a host name or address")
+    return text
+
+
+def allowed_host(text: str) -> str:
+    """argparse type: a host name the Host header may carry."""
+    name = bind_host(text).lower()
+    if name in ("*", "0.0.0.0", "::"):
+        raise argparse.ArgumentTypeError(f"{text!r}: name each host; wildcards are not allowed")
+    return name
+
+
+def token_text(text: str) -> str:
+    """argparse type: a token of at least 8 printable characters without spaces."""
+    if len(text) < 8 or not text.isprintable() or any(c.isspace() for c in text) or ";" in text:
+        raise argparse.ArgumentTypeError("the token must be at least 8 printable characters without spaces or ';'")
+    return text
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return value
+
+
+def add_serve_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from app.server.runlog import MIB, RunLimits
+    from app.server.security import TOKEN_ENV
+
+    d = RunLimits()
+    p = sub.add_parser(
+        "serve",
+        help="the live demo",
+        description="The live demo: landing page, API and 3D scene (under /scene), all on --port.",
+    )
+    p.add_argument("--host", type=bind_host, default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=port, default=8000, help="the one port a browser uses (default 8000)")
+    p.add_argument(
+        "--viser-port", type=port, default=8080, help="internal port of the scene server, on 127.0.0.1 (default 8080)"
+    )
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+    p.add_argument(
+        "--token",
+        type=token_text,
+        default=None,
+        help=f"token every request needs (default ${TOKEN_ENV}; generated when --host is not loopback)",
+    )
+    p.add_argument(
+        "--allow-host",
+        type=allowed_host,
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a further name the Host header may carry (repeatable)",
+    )
+    p.add_argument(
+        "--run-max-mb", type=positive_float, default=d.max_bytes / MIB, help="a recording ends at this size [MiB]"
+    )
+    p.add_argument(
+        "--run-max-s", type=positive_float, default=d.max_duration_s, help="a recording ends after this long [s]"
+    )
+    p.add_argument(
+        "--run-min-free-mb",
+        type=nonnegative_float,
+        default=d.min_free_bytes / MIB,
+        help="a recording needs this much free space to start [MiB]",
+    )
+    p.add_argument("--runs-keep", type=positive_int, default=d.keep_runs, help="keep at most this many runs")
+    p.add_argument(
+        "--runs-keep-mb", type=positive_float, default=d.keep_bytes / MIB, help="keep at most this much of runs [MiB]"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -236,11 +313,29 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from app.server.app import serve
+    from app.server.app import ServeOptions, serve
+    from app.server.runlog import MIB, RunLimits
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")
-    return serve(args.host, args.port, args.viser_port, args.data, args.redundant)
+    limits = RunLimits(
+        max_bytes=int(args.run_max_mb * MIB),
+        max_duration_s=args.run_max_s,
+        min_free_bytes=int(args.run_min_free_mb * MIB),
+        keep_runs=args.runs_keep,
+        keep_bytes=int(args.runs_keep_mb * MIB),
+    )
+    options = ServeOptions(
+        host=args.host,
+        port=args.port,
+        viser_port=args.viser_port,
+        data=args.data,
+        redundant=args.redundant,
+        token=args.token,
+        allow_hosts=tuple(args.allow_host),
+        limits=limits,
+    )
+    return serve(options)
 
 
 COMMANDS = {

@@ -74,7 +74,7 @@
       ui.ready = false;
       setEnabled(false);
     }
-    showScene(h.viser_port);
+    showScene(h.scene_url);
   }
 
   function setStatus(status, text) {
@@ -112,7 +112,7 @@
     showSceneLink(port);
   }
 
-  const sceneUrl = (port) => `${location.protocol}//${location.hostname}:${port}/`;
+  const sceneUrl = (url) => url; // /api/health gives the scene's address on this same port
 
   function showSceneLink(port) {
     const link = $("scene-link");

@@ -1,27 +1,39 @@
-"""The live demo's server: the API and landing page (uvicorn), the 3D scene (viser) and the live session.
+"""The live demo's server: the API, the landing page and the 3D scene on one port, and the live session.
 
 ``serve`` is what ``python -m app serve`` runs. It answers HTTP at once; the CMP is loaded (or learned,
-a few seconds) in a background thread, and the control loop starts when it is ready. Until then the
-API reports the learning progress and answers 503 where it needs the session.
+a few seconds) in a background thread, and the supervised control-loop process starts when it is
+ready. Until then the API reports the learning progress and answers 503 where it needs the session.
+The scene server (viser) listens on loopback only; the main port proxies it under ``/scene``
+(app.server.proxy), behind the Host/Origin/token checks of app.server.security.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import secrets
 import signal
 import socket
 import sys
 import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Protocol
 
 from app.errors import BimanualCmpError, StorageError
 from app.server import STATIC_DIR
+from app.server.proxy import SCENE_PATH, guard_internal_port
+from app.server.runlog import RunLimits
+from app.server.security import TOKEN_ENV, AccessPolicy, is_loopback
 
 if TYPE_CHECKING:
     from app.server.state import ServerState
 
+#: The scene server's address: loopback only (the main port proxies it under /scene).
+INTERNAL_HOST = "127.0.0.1"
+#: How much nicer than the loop process the web side runs (the loop keeps the normal priority).
+WEB_NICE = 5
 #: Seconds uvicorn waits for open connections at shutdown.
 GRACEFUL_SHUTDOWN_S = 3
 
@@ -73,8 +85,10 @@ def start_scene(state: ServerState, host: str, port: int) -> Scene | None:
     except ImportError as exc:
         log.warning("no 3D scene (app.server.scene cannot be imported: %s); serving without it", exc)
         return None
-    scene: Scene = SceneServer(state, host, port)
+    scene = SceneServer(state, host, port)
     state.viser_port = scene.start()
+    guard_internal_port(scene.server)
+    state.scene_path = SCENE_PATH
     return scene
 
 
@@ -119,7 +133,7 @@ def run_session(
             live.start()
             session = live
         else:  # the loop gets a process (and a core) of its own: the web threads cannot stall it
-            remote = SessionProcess(robot, path, state.runs)
+            remote = SessionProcess(robot, path, state.runs, state.runs.limits)
             remote.start()
             session = remote
         with lock:
@@ -135,23 +149,49 @@ def run_session(
         print(f"error: the live session could not start: {state.error}", file=sys.stderr, flush=True)
 
 
-def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bool = False) -> int:
-    """Run the live demo until Ctrl-C; returns the process exit code (2: bad data folder or busy port).
+@dataclass(frozen=True)
+class ServeOptions:
+    """Everything ``python -m app serve`` takes (checked by the CLI before anything starts).
 
-    Args:
+    Attributes:
         host: address to bind (127.0.0.1 unless told otherwise).
-        port: port of the landing page and the API.
-        viser_port: port of the 3D scene.
+        port: the main port: the landing page, the API and the 3D scene under /scene.
+        viser_port: the scene server's internal port (always bound to 127.0.0.1).
         data: the data folder (None: $BIMANUAL_CMP_DATA or ./data).
         redundant: 7-joint arms (E1 unlocked) with the null-space posture task.
+        token: the token every request needs (None: $BIMANUAL_CMP_TOKEN; generated when bound beyond loopback).
+        allow_hosts: further names the Host header may carry.
+        limits: recording caps, free space and retention.
     """
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    viser_port: int = 8080
+    data: str | None = None
+    redundant: bool = False
+    token: str | None = None
+    allow_hosts: tuple[str, ...] = ()
+    limits: RunLimits = field(default_factory=RunLimits)
+
+
+def resolve_token(host: str, given: str | None) -> str | None:
+    """The token of a server: --token, else $BIMANUAL_CMP_TOKEN, else a new one beyond loopback."""
+    token = given or os.environ.get(TOKEN_ENV) or None
+    if token is None and not is_loopback(host):
+        token = secrets.token_urlsafe(24)
+    return token
+
+
+def serve(options: ServeOptions) -> int:
+    """Run the live demo until Ctrl-C; returns the process exit code (2: bad data folder or busy port)."""
     from app.learning import data_dir
 
     try:
-        folder = data_dir(data)
+        folder = data_dir(options.data)
     except StorageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    host, port = options.host, options.port
     try:
         sock = bind_port(host, port)
     except OSError as exc:
@@ -168,32 +208,39 @@ def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bo
     from app.server.runlog import RunStore
     from app.server.state import ServerState
 
-    state = ServerState(data_dir=folder, runs=RunStore(folder / "runs"))
+    token = resolve_token(host, options.token)
+    policy = AccessPolicy.for_bind(host, port, token, options.allow_hosts)
+    state = ServerState(data_dir=folder, runs=RunStore(folder / "runs", options.limits))
+    lock, stopping = threading.Lock(), threading.Event()
+    # the learning thread starts the loop process; both keep this thread's priority ...
+    worker = threading.Thread(
+        target=run_session, args=(state, folder, lock, stopping, False, options.redundant), name="learn", daemon=True
+    )
+    worker.start()
+    lower_web_priority()  # ... while the web side (this thread, and the threads it starts) yields to them
+
     try:
-        scene = start_scene(state, host, viser_port)
+        scene = start_scene(state, INTERNAL_HOST, options.viser_port)
     except RuntimeError as exc:
         sock.close()
-        print(f"error: the 3D scene cannot start on {host}:{viser_port}: {exc} (see --viser-port)", file=sys.stderr)
+        print(f"error: the 3D scene cannot start on {options.viser_port}: {exc} (see --viser-port)", file=sys.stderr)
         return 2
     except OSError as exc:  # a broken scene must not take the API down
         log.warning("the 3D scene failed to start (%s: %s); serving without it", type(exc).__name__, exc)
         scene = None
 
-    lock, stopping = threading.Lock(), threading.Event()
-    worker = threading.Thread(
-        target=run_session, args=(state, folder, lock, stopping, False, redundant), name="learn", daemon=True
-    )
-    worker.start()
-
-    shown = url_host(host)
-    print(f"landing page: http://{shown}:{port}/", flush=True)
-    print(f"API docs:     http://{shown}:{port}/docs", flush=True)
-    if state.viser_port is not None:
-        print(f"3D scene:     http://{shown}:{state.viser_port}/", flush=True)
+    shown = f"http://{url_host(host)}:{port}"
+    query = f"?token={token}" if token else ""
+    if not is_loopback(host):
+        print(f"warning: bound to {host}: reachable from the network; every request needs the token", flush=True)
+    print(f"landing page: {shown}/{query}", flush=True)
+    print(f"API docs:     {shown}/docs{query}", flush=True)
+    if state.scene_path is not None:
+        print(f"3D scene:     {shown}{state.scene_path}{query}", flush=True)
     print(f"data folder:  {folder}   (Ctrl-C stops)", flush=True)
 
     config = uvicorn.Config(
-        create_app(state, STATIC_DIR),
+        create_app(state, STATIC_DIR, policy),
         log_level="warning",
         access_log=False,
         lifespan="off",
@@ -230,8 +277,20 @@ def serve(host: str, port: int, viser_port: int, data: str | None, redundant: bo
     return code
 
 
+def lower_web_priority() -> None:
+    """Raise the niceness of the calling thread (on Linux niceness is per thread; new threads inherit it).
+
+    The loop process was (or will be) spawned by a thread started before this call, so it keeps the
+    normal priority: on a busy machine the kernel then prefers the 1 kHz loop to the web side.
+    """
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(os.PRIO_PROCESS, 0) + WEB_NICE)
+    except OSError as exc:
+        log.warning("could not lower the web side's priority: %s", exc)
+
+
 def _interrupt(signum: int, frame: FrameType | None) -> None:
     raise KeyboardInterrupt
 
 
-__all__ = ["serve"]
+__all__ = ["ServeOptions", "serve"]

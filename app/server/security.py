@@ -1,11 +1,214 @@
-"""Request hygiene for the main port (ASGI middleware): body size now; Host, Origin and token checks."""
+"""Who may use the main port: Host allow-list, Origin checks, JSON bodies, a token; and body size.
+
+The model is Jupyter's server:
+
+- The ``Host`` header must name this server: localhost, the loopback addresses, the bound address
+  (with a wildcard bind: this machine's name and addresses) and the ``--allow-host`` extras. Any
+  other Host (DNS rebinding) is 403.
+- State-changing requests (POST, PUT, PATCH, DELETE) need ``Content-Type: application/json`` (415
+  otherwise: a cross-site HTML form cannot send it without a CORS preflight, which is never granted)
+  and, when the browser says where they come from, an allowed ``Origin`` (this server's host and
+  port); a foreign or ``null`` Origin, or ``Sec-Fetch-Site: cross-site``, is 403. Clients that are not
+  browsers send no Origin and are let through (by the token, when there is one).
+- A websocket handshake (the scene under ``/scene``) with a foreign Origin is refused (403).
+- With a token (always when bound beyond loopback), every request needs it, loopback included: as
+  ``?token=...`` (which also sets an HttpOnly cookie), the cookie, or ``Authorization: token ...``.
+  Without it: 401; with a wrong one: 403.
+"""
 
 from __future__ import annotations
+
+import hmac
+import ipaddress
+import logging
+import socket
+from collections.abc import Iterable
+from dataclasses import dataclass
+from http.cookies import CookieError, SimpleCookie
+from urllib.parse import parse_qs, urlsplit
 
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.server.api.schemas import MAX_BODY_BYTES
+#: Largest request body accepted, for every request [bytes].
+MAX_BODY_BYTES = 16 * 1024
+#: The environment variable that gives the token (like --token).
+TOKEN_ENV = "BIMANUAL_CMP_TOKEN"
+TOKEN_COOKIE = "bimanual_cmp_token"
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+WILDCARD_HOSTS = frozenset({"", "0.0.0.0", "::"})
+
+log = logging.getLogger(__name__)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether a bind address only reaches this machine (localhost or 127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def split_host(value: str) -> tuple[str, int | None]:
+    """The host name (lower case, no brackets) and port of a Host header or URL authority.
+
+    Raises:
+        ValueError: not a host[:port].
+    """
+    parts = urlsplit(f"//{value}")
+    if parts.hostname is None or parts.username is not None or parts.path or parts.query:
+        raise ValueError(f"not a host: {value!r}")
+    return parts.hostname.lower(), parts.port
+
+
+def machine_names() -> set[str]:
+    """This machine's host name, full name and the addresses they resolve to (for a wildcard bind)."""
+    names = {socket.gethostname().lower(), socket.getfqdn().lower()}
+    for name in list(names):
+        try:
+            for info in socket.getaddrinfo(name, None):
+                names.add(str(info[4][0]).lower())
+        except OSError:
+            continue
+    return names
+
+
+@dataclass(frozen=True)
+class AccessPolicy:
+    """What the main port accepts (see the module docstring).
+
+    Attributes:
+        hosts: allowed host names / addresses in Host and Origin (lower case).
+        port: the main port (an Origin must name it).
+        token: the token every request needs, or None (loopback without --token).
+    """
+
+    hosts: frozenset[str]
+    port: int
+    token: str | None
+
+    @classmethod
+    def for_bind(cls, host: str, port: int, token: str | None, extra_hosts: Iterable[str] = ()) -> AccessPolicy:
+        """The policy of a server bound to host:port."""
+        hosts = set(LOOPBACK_NAMES) | {h.lower() for h in extra_hosts}
+        if host in WILDCARD_HOSTS:
+            hosts |= machine_names()
+        else:
+            hosts.add(host.lower().strip("[]"))
+        return cls(frozenset(hosts), port, token)
+
+    def host_allowed(self, value: str | None) -> bool:
+        if not value:
+            return False
+        try:
+            name, _ = split_host(value)
+        except ValueError:
+            return False
+        return name in self.hosts
+
+    def origin_allowed(self, origin: str) -> bool:
+        """Whether an Origin header names this server (scheme http(s), an allowed host, the main port)."""
+        parts = urlsplit(origin)
+        if parts.scheme not in ("http", "https") or parts.hostname is None:
+            return False
+        try:
+            port = parts.port or (443 if parts.scheme == "https" else 80)
+        except ValueError:
+            return False
+        return parts.hostname.lower() in self.hosts and port == self.port
+
+    def token_matches(self, given: str | None) -> bool:
+        return self.token is not None and given is not None and hmac.compare_digest(given, self.token)
+
+    def refusal(self, kind: str, method: str, headers: dict[str, str], query: dict[str, list[str]]) -> (
+        tuple[int, str] | None
+    ):
+        """Why a request is refused ((status, reason)), or None when it may go on."""
+        if not self.host_allowed(headers.get("host")):
+            return 403, "Host header not allowed (see --allow-host)"
+        if self.token is not None:
+            given = given_token(headers, query)
+            if given is None:
+                return 401, "a token is needed: open the URL the server printed (?token=...)"
+            if not self.token_matches(given):
+                return 403, "wrong token"
+        origin = headers.get("origin")
+        cross_site = headers.get("sec-fetch-site") == "cross-site"
+        if kind == "websocket" or method not in SAFE_METHODS:
+            if origin is not None and not self.origin_allowed(origin):
+                return 403, "Origin not allowed: only this server's own pages may do that"
+            if cross_site:
+                return 403, "cross-site request refused"
+        if kind == "http" and method not in SAFE_METHODS:
+            media_type = headers.get("content-type", "").split(";")[0].strip().lower()
+            if media_type != "application/json":
+                return 415, "state-changing requests take a JSON body (Content-Type: application/json)"
+        return None
+
+
+def given_token(headers: dict[str, str], query: dict[str, list[str]]) -> str | None:
+    """The token a request carries: ?token=, Authorization: token/Bearer, or the cookie."""
+    if query.get("token"):
+        return query["token"][0]
+    auth = headers.get("authorization", "")
+    scheme, _, value = auth.partition(" ")
+    if scheme.lower() in ("token", "bearer") and value:
+        return value.strip()
+    cookie = headers.get("cookie")
+    if cookie:
+        try:
+            jar = SimpleCookie(cookie)
+        except CookieError:
+            return None
+        if TOKEN_COOKIE in jar:
+            return jar[TOKEN_COOKIE].value
+    return None
+
+
+class AccessGuard:
+    """ASGI middleware applying an AccessPolicy to every HTTP request and websocket handshake."""
+
+    def __init__(self, app: ASGIApp, policy: AccessPolicy) -> None:
+        self.app = app
+        self.policy = policy
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        kind = scope["type"]
+        if kind not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        query = parse_qs(scope.get("query_string", b"").decode("latin-1"))
+        method = str(scope.get("method", "GET")).upper()
+        refusal = self.policy.refusal(kind, method, headers, query)
+        if refusal is not None:
+            status, reason = refusal
+            log.info("refused %s %s: %s", method if kind == "http" else "websocket", scope.get("path"), reason)
+            if kind == "websocket":
+                await send({"type": "websocket.close", "code": 1008, "reason": reason})  # a 403 handshake
+            else:
+                response = JSONResponse({"detail": reason}, status_code=status)
+                await response(scope, receive, send)
+            return
+        if kind == "http" and self.policy.token is not None and query.get("token"):
+            await self.app(scope, receive, self._with_cookie(send))
+            return
+        await self.app(scope, receive, send)
+
+    def _with_cookie(self, send: Send) -> Send:
+        """Keep a token given in the URL in a cookie, so the page's own requests carry it."""
+        assert self.policy.token is not None
+        cookie = f"{TOKEN_COOKIE}={self.policy.token}; Path=/; HttpOnly; SameSite=Strict".encode("latin-1")
+
+        async def send_with_cookie(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", []), (b"set-cookie", cookie)]}
+            await send(message)
+
+        return send_with_cookie
 
 
 class BodySizeLimit:

@@ -23,18 +23,24 @@ from fastapi.staticfiles import StaticFiles
 
 from app import __version__
 from app.errors import BimanualCmpError
+from app.server import proxy
 from app.server.api import cmps, control, runs, status
 from app.server.api.cmps import CMPCache
 from app.server.api.common import sanitize_issue, status_for
-from app.server.api.schemas import MAX_BODY_BYTES, ValidationErrorResponse
-from app.server.security import BodySizeLimit
+from app.server.api.schemas import ValidationErrorResponse
+from app.server.security import MAX_BODY_BYTES, AccessGuard, AccessPolicy, BodySizeLimit
 from app.server.state import ServerState
 
 log = logging.getLogger(__name__)
 
 
-def create_app(state: ServerState, static_dir: Path) -> FastAPI:
-    """The FastAPI application serving ``state`` and the landing page in ``static_dir``."""
+def create_app(state: ServerState, static_dir: Path, policy: AccessPolicy | None = None) -> FastAPI:
+    """The FastAPI application serving ``state``, the landing page in ``static_dir`` and the scene.
+
+    Args:
+        policy: who may use it (Host, Origin, token; see app.server.security). None: no checks (in-process
+            tests only; ``serve`` always passes one).
+    """
     app = FastAPI(
         title="bimanual-cmp live demo",
         version=__version__,
@@ -45,6 +51,8 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
     app.state.server = state
     app.state.cmp_cache = CMPCache()
     app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
+    if policy is not None:
+        app.add_middleware(AccessGuard, policy=policy)  # added last: it runs first
     hidden = [str(state.data_dir), str(state.data_dir.resolve())]
 
     def scrub(text: str) -> str:
@@ -80,7 +88,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
         return FileResponse(index, media_type="text/html", headers={"Cache-Control": "no-cache"})
 
     app.mount("/static", StaticFiles(directory=static_dir, check_dir=False), name="static")
-    for module in (status, control, cmps, runs):
+    for module in (status, control, cmps, runs, proxy):
         app.include_router(module.router)
     return app
 

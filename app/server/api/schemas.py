@@ -26,9 +26,8 @@ from app.controller import GAIN_BOUNDS, VARIANTS, Gains, VftTranslation
 from app.experiment import PushProfile
 from app.robot import ARMS
 from app.server.runlog import RUN_ID_PATTERN
+from app.server.security import MAX_BODY_BYTES
 
-#: Largest request body accepted, for every request [bytes].
-MAX_BODY_BYTES = 16 * 1024
 #: Bounds that keep request numbers physical (PushProfile checks the rest with its own messages).
 MAX_PUSH_START_S = 600.0
 MAX_DIRECTION_COMPONENT = 1e6
