@@ -121,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
+    p.add_argument(
+        "--browsers", type=int, default=0, help="with --server: headless Chromium pages showing the scene (default 0)"
+    )
 
     add_serve_parser(sub)
     return parser
@@ -298,13 +301,15 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
     if args.server:
-        from app.loadtest import MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
+        from app.loadtest import MAX_BROWSERS, MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
 
         if not 1 <= args.clients <= MAX_CLIENTS:
             parser.error(f"--clients must be in [1, {MAX_CLIENTS}]")
         if args.rate > MAX_RATE_HZ or not 5.0 <= args.seconds <= MAX_SECONDS:
             parser.error(f"--rate must be at most {MAX_RATE_HZ:g} and --seconds in [5, {MAX_SECONDS:g}]")
-        print_result(run_server_bench(args.clients, args.rate, args.seconds), args.json)
+        if not 0 <= args.browsers <= MAX_BROWSERS:
+            parser.error(f"--browsers must be in [0, {MAX_BROWSERS}]")
+        print_result(run_server_bench(args.clients, args.rate, args.seconds, browsers=args.browsers), args.json)
         return 0
     if not 100 <= args.ticks <= 1_000_000:
         parser.error("--ticks must be in [100, 1000000]")

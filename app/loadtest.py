@@ -1,15 +1,21 @@
 """``python -m app bench --server``: the live server under load, measured from outside.
 
-Starts ``python -m app serve`` on free loopback ports, connects several viser websocket clients (as
-browsers do, with viser's subprotocol) and sends a steady stream of API requests, all bounded in count
-and time; meanwhile it samples the control loop's own timing from /api/metrics. Reports the control
-rate, the loop's wall-clock lag (p50/p99), the scene update rate each client receives, and the API
-latency (p50/p99). Only 127.0.0.1 is ever contacted.
+Starts ``python -m app serve`` on free loopback ports and loads it the way browsers do: every scene
+client opens the scene's websocket on the main port (``/scene``, with the page's Origin and viser's
+subprotocol), sends a camera message (only then does viser count it as a client and give it its own
+drag handles), and one of them drags its left handle back and forth. Meanwhile a steady stream of API
+requests runs, and the control loop's own timing is sampled from /api/metrics. Optionally, headless
+Chromium pages render the scene on the same machine (``browsers``). Everything is bounded in count and
+time, and only 127.0.0.1 is ever contacted.
+
+:class:`SceneClient` is also what the tests use to send GUI messages over the websocket.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import math
 import os
 import socket
 import subprocess
@@ -19,11 +25,29 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
+import zstandard
 
 MAX_SECONDS = 120.0
 MAX_CLIENTS = 16
 MAX_RATE_HZ = 500.0
+MAX_BROWSERS = 2
+#: How far the dragging client moves its handle from the TCP [m] (a 200 N/m spring: up to 10 N).
+DRAG_AMPLITUDE_M = 0.05
+DRAG_HZ = 0.5
+CAMERA_MESSAGE: dict[str, Any] = {
+    "type": "ViewerCameraMessage",
+    "wxyz": [1.0, 0.0, 0.0, 0.0],
+    "position": [1.65, -1.05, 1.0],
+    "fov": 1.0,
+    "near": 0.01,
+    "far": 100.0,
+    "image_height": 720,
+    "image_width": 1280,
+    "look_at": [0.45, 0.12, 0.22],
+    "up_direction": [0.0, 0.0, 1.0],
+}
 
 
 def free_port() -> int:
@@ -32,19 +56,139 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _scene_client(port: int, seconds: float, counts: list[int]) -> None:
-    import viser
-    import websockets
+def decode_window(data: bytes) -> list[dict[str, Any]]:
+    """The messages of one viser server->client window (16-byte header, zstd msgpack, binary buffers)."""
+    size, compressed = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(data[16 : 16 + compressed], max_output_size=size)
+    messages: list[dict[str, Any]] = msgspec.msgpack.decode(inner)["messages"]
+    return messages
 
-    uri = f"ws://127.0.0.1:{port}"
-    async with websockets.connect(uri, subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:  # type: ignore[list-item]
-        end = time.monotonic() + seconds
+
+class SceneClient:
+    """A browser-like client of the scene's websocket on the main port.
+
+    Args:
+        port: the main port.
+        origin: the Origin header (a browser always sends its page's); None sends none.
+        token: the server's token, sent as its cookie.
+    """
+
+    def __init__(self, port: int, origin: str | None = "self", token: str | None = None) -> None:
+        self.port = port
+        self.origin = f"http://127.0.0.1:{port}" if origin == "self" else origin
+        self.token = token
+        self.ws: Any = None
+        self.received = 0
+        #: GUI inputs by label: (uuid, the creation message); transform controls by name: owner.
+        self.gui: dict[str, tuple[str, dict[str, Any]]] = {}
+        self.controls: dict[str, str] = {}
+
+    async def connect(self) -> None:
+        """Open the websocket (raises websockets' InvalidStatus when the handshake is refused)."""
+        import viser
+        from websockets.asyncio.client import connect
+
+        headers: dict[str, str] = {}
+        if self.token:
+            headers["Cookie"] = f"bimanual_cmp_token={self.token}"
+        self.ws = await connect(
+            f"ws://127.0.0.1:{self.port}/scene",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            origin=self.origin,  # type: ignore[arg-type]
+            additional_headers=headers,
+            max_size=None,
+            compression=None,
+            proxy=None,
+        )
+
+    async def send(self, message: dict[str, Any]) -> None:
+        await self.ws.send(msgspec.msgpack.encode(message))
+
+    async def send_camera(self) -> None:
+        """What makes viser count this connection as a client (and give it its handles)."""
+        await self.send(CAMERA_MESSAGE)
+
+    async def receive(self, timeout_s: float) -> int:
+        """Take messages for up to timeout_s [s], noting GUI inputs and transform controls; returns windows."""
+        windows = 0
+        end = time.monotonic() + timeout_s
         while (left := end - time.monotonic()) > 0:
             try:
-                await asyncio.wait_for(ws.recv(), timeout=left)
+                data = await asyncio.wait_for(self.ws.recv(), timeout=left)
             except asyncio.TimeoutError:
                 break
-            counts[0] += 1
+            windows += 1
+            self.received += 1
+            if isinstance(data, bytes):
+                self._note(decode_window(data))
+        return windows
+
+    async def wait_for_gui(self, label: str, timeout_s: float = 10.0) -> str:
+        """The uuid of the GUI input with this label, once the server has sent it."""
+        end = time.monotonic() + timeout_s
+        while label not in self.gui and time.monotonic() < end:
+            await self.receive(0.2)
+        if label not in self.gui:
+            raise TimeoutError(f"no GUI input {label!r} within {timeout_s} s")
+        return self.gui[label][0]
+
+    async def wait_for_control(self, name: str, timeout_s: float = 10.0) -> str:
+        """The owner of the transform control ``name`` (its drag messages must echo it)."""
+        end = time.monotonic() + timeout_s
+        while name not in self.controls and time.monotonic() < end:
+            await self.receive(0.2)
+        if name not in self.controls:
+            raise TimeoutError(f"no transform control {name!r} within {timeout_s} s")
+        return self.controls[name]
+
+    async def set_gui(self, label: str, value: Any) -> None:
+        """Send a GUI edit, as viser's client does when a user changes an input."""
+        await self.send({"type": "GuiUpdateMessage", "uuid": self.gui[label][0], "updates": {"value": value}})
+
+    async def drag(self, name: str, position: tuple[float, float, float], phase: str = "update") -> None:
+        """Send a drag of a transform control: phase "start", "update" or "end"."""
+        owner = self.controls.get(name, "")
+        if phase == "start":
+            await self.send({"type": "TransformControlsDragStartMessage", "name": name, "owner": owner})
+        elif phase == "end":
+            await self.send({"type": "TransformControlsDragEndMessage", "name": name, "owner": owner})
+        else:
+            message = {"name": name, "wxyz": [1.0, 0.0, 0.0, 0.0], "position": list(position), "owner": owner}
+            await self.send({"type": "TransformControlsUpdateMessage", **message})
+
+    async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+
+    def _note(self, messages: list[dict[str, Any]]) -> None:
+        for m in messages:
+            kind = m.get("type", "")
+            if kind.startswith("Gui") and "uuid" in m and isinstance(m.get("props"), dict) and "label" in m["props"]:
+                self.gui[str(m["props"]["label"])] = (str(m["uuid"]), m)
+            elif kind == "TransformControlsMessage" and "name" in m:
+                self.controls[str(m["name"])] = str(m.get("owner", ""))
+
+
+async def _scene_client(port: int, seconds: float, counts: list[int], drags: bool, tcp_m: list[float]) -> None:
+    client = SceneClient(port)
+    await client.connect()
+    try:
+        await client.send_camera()
+        if drags:
+            await client.wait_for_control("/left/handle")
+            await client.drag("/left/handle", (0.0, 0.0, 0.0), "start")
+        start = time.monotonic()
+        end = start + seconds
+        while (now := time.monotonic()) < end:
+            if drags:
+                offset = DRAG_AMPLITUDE_M * math.sin(2.0 * math.pi * DRAG_HZ * (now - start))
+                position = (tcp_m[0], tcp_m[1] + offset, tcp_m[2])
+                await client.drag("/left/handle", position)
+            counts[0] += await client.receive(min(0.05, end - now))
+        if drags:
+            await client.drag("/left/handle", (0.0, 0.0, 0.0), "end")
+    finally:
+        await client.close()
 
 
 async def _api_stream(base: str, rate_hz: float, seconds: float, latencies: list[float], errors: list[str]) -> None:
@@ -55,10 +199,10 @@ async def _api_stream(base: str, rate_hz: float, seconds: float, latencies: list
         ("GET", "/api/state", None),
         ("POST", "/api/switches", {"tau_rec": True, "tau_biman": True, "tau_vft": True}),
         ("GET", "/api/history", None),
-        ("POST", "/api/push", {"arm": "left", "direction": [0, 1, 0], "peak_n": 5.0, "duration_s": 0.5}),
+        ("POST", "/api/push", {"arm": "right", "direction": [0, 1, 0], "peak_n": 5.0, "duration_s": 0.5}),
     ]
     n = int(rate_hz * seconds)
-    async with httpx.AsyncClient(base_url=base, timeout=5.0) as client:
+    async with httpx.AsyncClient(base_url=base, timeout=5.0, trust_env=False) as client:
         start = time.monotonic()
         for i in range(n):
             due = start + i / rate_hz
@@ -74,28 +218,54 @@ async def _api_stream(base: str, rate_hz: float, seconds: float, latencies: list
             latencies.append(time.perf_counter() - t0)
 
 
-async def _sample_loop(base: str, seconds: float, samples: list[dict[str, float]]) -> None:
+async def _sample_loop(base: str, seconds: float, samples: list[dict[str, Any]]) -> None:
     import httpx
 
-    async with httpx.AsyncClient(base_url=base, timeout=5.0) as client:
+    async with httpx.AsyncClient(base_url=base, timeout=5.0, trust_env=False) as client:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             await asyncio.sleep(2.0)
-            r = await client.get("/api/metrics")
-            if r.status_code == 200:
-                samples.append({"wall": time.monotonic(), **r.json()["loop"]})
+            metrics = await client.get("/api/metrics")
+            health = await client.get("/api/health")
+            if metrics.status_code == 200:
+                samples.append(
+                    {"wall": time.monotonic(), "clients": health.json()["scene_clients"], **metrics.json()["loop"]}
+                )
 
 
-async def _measure(port: int, viser_port: int, clients: int, rate_hz: float, seconds: float) -> dict[str, Any]:
+async def _browsers(port: int, n: int, seconds: float) -> None:
+    """n headless Chromium pages rendering the scene (software WebGL) for the whole measurement."""
+    if n == 0:
+        return
+    from playwright.async_api import async_playwright
+
+    args = ["--no-sandbox", "--disable-gpu", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"]
+    async with async_playwright() as p:
+        browser = await p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+        try:
+            pages = [await browser.new_page(viewport={"width": 1280, "height": 720}) for _ in range(n)]
+            for page in pages:
+                await page.goto(f"http://127.0.0.1:{port}/scene/")
+            await asyncio.sleep(seconds)
+        finally:
+            await browser.close()
+
+
+async def _measure(port: int, clients: int, rate_hz: float, seconds: float, browsers: int) -> dict[str, Any]:
+    import httpx
+
     base = f"http://127.0.0.1:{port}"
+    async with httpx.AsyncClient(base_url=base, timeout=5.0, trust_env=False) as client:
+        tcp = (await client.get("/api/state")).json()["tcp_m"]["left"]
     counts = [[0] for _ in range(clients)]
     latencies: list[float] = []
     errors: list[str] = []
-    samples: list[dict[str, float]] = []
+    samples: list[dict[str, Any]] = []
     await asyncio.gather(
-        *(_scene_client(viser_port, seconds, c) for c in counts),
+        *(_scene_client(port, seconds, c, i == 0, tcp) for i, c in enumerate(counts)),
         _api_stream(base, rate_hz, seconds, latencies, errors),
         _sample_loop(base, seconds, samples),
+        _browsers(port, browsers, seconds),
     )
     if len(samples) < 2:
         raise RuntimeError("the server did not report its loop timing")
@@ -103,6 +273,8 @@ async def _measure(port: int, viser_port: int, clients: int, rate_hz: float, sec
     lat = np.array(latencies) * 1e3
     return {
         "clients": clients,
+        "browsers": browsers,
+        "scene_clients_counted": int(max(s["clients"] for s in samples)),
         "api_rate_hz": rate_hz,
         "seconds": seconds,
         "control_rate_hz": float(rate),
@@ -119,11 +291,19 @@ async def _measure(port: int, viser_port: int, clients: int, rate_hz: float, sec
 
 
 def run_server_bench(
-    clients: int = 4, rate_hz: float = 50.0, seconds: float = 20.0, data: str | None = None
+    clients: int = 4, rate_hz: float = 50.0, seconds: float = 20.0, data: str | None = None, browsers: int = 0
 ) -> dict[str, Any]:
-    """Start a server, load it, measure, stop it. Bounded: clients, rate and time are capped."""
-    if not (1 <= clients <= MAX_CLIENTS and 0.0 < rate_hz <= MAX_RATE_HZ and 5.0 <= seconds <= MAX_SECONDS):
-        raise ValueError(f"clients 1-{MAX_CLIENTS}, rate (0, {MAX_RATE_HZ:g}] Hz, seconds 5-{MAX_SECONDS:g}")
+    """Start a server, load it, measure, stop it. Bounded: clients, rate, browsers and time are capped."""
+    if not (
+        1 <= clients <= MAX_CLIENTS
+        and 0.0 < rate_hz <= MAX_RATE_HZ
+        and 5.0 <= seconds <= MAX_SECONDS
+        and 0 <= browsers <= MAX_BROWSERS
+    ):
+        raise ValueError(
+            f"clients 1-{MAX_CLIENTS}, rate (0, {MAX_RATE_HZ:g}] Hz, seconds 5-{MAX_SECONDS:g}, "
+            f"browsers 0-{MAX_BROWSERS}"
+        )
     port, viser_port = free_port(), free_port()
     folder = data or os.environ.get("BIMANUAL_CMP_DATA") or str(Path(__file__).resolve().parent.parent / "data")
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below, after the server)
@@ -137,18 +317,17 @@ def run_server_bench(
 
         deadline = time.monotonic() + 120.0
         while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2.0).json().get("status") == "running":
+            with contextlib.suppress(httpx.HTTPError, ValueError):
+                health = httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2.0, trust_env=False).json()
+                if health.get("ready"):
                     break
-            except (httpx.HTTPError, ValueError):
-                pass
             if proc.poll() is not None:
                 raise RuntimeError("the server exited while starting")
             time.sleep(0.5)
         else:
             raise RuntimeError("the server did not start within 120 s")
         time.sleep(2.0)  # let the loop settle
-        return asyncio.run(_measure(port, viser_port, clients, rate_hz, seconds))
+        return asyncio.run(_measure(port, clients, rate_hz, seconds, browsers))
     finally:
         proc.terminate()
         try:

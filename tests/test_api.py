@@ -7,6 +7,7 @@ process, so what the tests measure of it is what a user of the demo gets.
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import io
 import json
@@ -25,14 +26,18 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import msgspec
 import numpy as np
 import pytest
+import websockets
 from serving import serve_command, stop_server
 
 from app.cli import main as cli_main
-from app.loadtest import free_port
+from app.loadtest import CAMERA_MESSAGE, SceneClient, free_port
 from app.robot import Robot
 from app.server.session import log_columns
+
+HANDLE_K_LABEL = "Handle k [N/m]"
 
 REPO = Path(__file__).resolve().parent.parent
 START_TIMEOUT_S = 90.0
@@ -401,7 +406,7 @@ BAD_REQUESTS: list[tuple[str, str, str | None, set[int]]] = [
     ("GET", "/api/cmps/cmp_6dof_2.50kg/trajectory?dt_s=abc", None, {422}),
     ("GET", "/static/..%2F..%2Fpyproject.toml", None, {400, 404}),
     ("GET", "/api/nothing-here", None, {404}),
-    ("DELETE", "/api/push", None, {405}),
+    ("DELETE", "/api/push", None, {405, 415}),  # the JSON-body check comes first
 ]
 
 
@@ -416,7 +421,7 @@ def test_bad_input_is_refused(server: Server, method: str, path: str, body: str 
 
 def test_non_json_content_type_is_refused(server: Server) -> None:
     r = server.client.post("/api/push", content='{"peak_n": 20}', headers={"content-type": "text/plain"})
-    assert r.status_code == 422
+    assert r.status_code == 415
 
 
 def test_server_still_healthy_after_bad_input(server: Server) -> None:
@@ -438,6 +443,191 @@ def test_server_still_healthy_after_bad_input(server: Server) -> None:
     assert not [e for e in events if e["kind"] in ("command_error", "divergence")], events
     assert server.proc.poll() is None
     assert "Traceback" not in server.log_text()
+
+
+# -- only the user's own browser drives the robots ------------------------------------------------
+FOREIGN = "http://evil.example"
+
+
+def handshake_status(client: SceneClient) -> int:
+    """The HTTP status of a scene websocket handshake (101 when it is accepted)."""
+
+    async def attempt() -> int:
+        try:
+            await client.connect()
+        except websockets.InvalidStatus as exc:
+            return int(exc.response.status_code)
+        await client.close()
+        return 101
+
+    return asyncio.run(attempt())
+
+
+def raw_handshake_status(port: int, host: str) -> int:
+    """The status of a websocket handshake to /scene with a given Host header (written by hand: clients
+    set Host from the URL)."""
+    import base64
+
+    import viser
+
+    key = base64.b64encode(os.urandom(16)).decode()
+    request = (
+        f"GET /scene HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}\r\n\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", port), timeout=5.0) as sock:
+        sock.sendall(request.encode())
+        status_line = sock.recv(4096).split(b"\r\n", 1)[0].decode()
+    return int(status_line.split()[1])
+
+
+def test_a_foreign_host_is_refused_on_http_and_on_the_websocket(server: Server) -> None:
+    """DNS rebinding: a page of evil.example whose name now resolves to 127.0.0.1."""
+    r = server.client.get("/api/health", headers={"Host": f"evil.example:{server.port}"})
+    assert r.status_code == 403 and "Host" in r.json()["detail"]
+    r = server.client.post("/api/control", json={"action": "pause"}, headers={"Host": "evil.example"})
+    assert r.status_code == 403 and not server.client.get("/api/state").json()["paused"]
+    assert raw_handshake_status(server.port, host=f"evil.example:{server.port}") == 403
+    assert raw_handshake_status(server.port, host=f"127.0.0.1:{server.port}") == 101
+    assert server.client.get("/api/health", headers={"Host": f"localhost:{server.port}"}).status_code == 200
+
+
+def test_a_foreign_origin_can_neither_push_nor_record(server: Server) -> None:
+    """The finding: from a foreign origin we pushed the left arm with 50 N and started a recording."""
+    wait_until_quiet(server)
+    c = server.client
+    foreign = {"Origin": FOREIGN}
+    r = c.post("/api/push", json={"arm": "left", "peak_n": 50.0, "duration_s": 1.0}, headers=foreign)
+    assert r.status_code == 403 and "Origin" in r.json()["detail"]
+    assert c.post("/api/runs/start", json={}, headers=foreign).status_code == 403
+    assert c.post("/api/runs/start", json={}, headers={"Origin": "null"}).status_code == 403
+    assert c.post("/api/runs/start", json={}, headers={"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    time.sleep(0.3)
+    metrics = c.get("/api/metrics").json()
+    assert max(metrics["applied_n"]) == 0.0 and metrics["recording"] is None
+    own = {"Origin": f"http://127.0.0.1:{server.port}"}  # the landing page itself may
+    assert c.post("/api/control", json={"action": "resume"}, headers=own).status_code == 200
+    assert c.get("/api/runs/run-20000101-000000-abcdef", headers=foreign).status_code == 404  # reads are not state
+
+
+def test_a_cross_site_form_cannot_stop_a_recording(server: Server) -> None:
+    """The finding: POST /api/runs/stop took no body, so a cross-site HTML form could call it."""
+    c = server.client
+    run_id = c.post("/api/runs/start", json={"decimation": 50}).json()["run_id"]
+    try:
+        form = {"content-type": "application/x-www-form-urlencoded"}
+        assert c.post("/api/runs/stop", content=f"run_id={run_id}", headers=form).status_code == 415
+        assert c.post("/api/runs/stop", content="", headers={"content-type": "text/plain"}).status_code == 415
+        assert c.get("/api/metrics").json()["recording"] == run_id
+    finally:
+        assert c.post("/api/runs/stop", json={"run_id": run_id}).status_code == 200
+
+
+def test_the_scene_websocket_refuses_foreign_origins_at_the_handshake(server: Server) -> None:
+    assert handshake_status(SceneClient(server.port, origin=FOREIGN)) == 403
+    assert handshake_status(SceneClient(server.port, origin="null")) == 403
+    assert handshake_status(SceneClient(server.port)) == 101  # the page's own origin
+
+
+def test_the_scene_is_served_on_the_main_port(server: Server) -> None:
+    health = server.client.get("/api/health").json()
+    assert health["scene_url"] == f"http://127.0.0.1:{server.port}/scene/"
+    page = server.client.get("/scene/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html") and "<html" in page.text
+    assert server.client.get("/scene", follow_redirects=False).status_code == 307
+
+
+def test_the_internal_scene_port_drops_direct_connections(server: Server) -> None:
+    """A page in the user's browser can reach 127.0.0.1:<internal port> too: only the proxy may use it."""
+    import viser
+    from websockets.asyncio.client import connect
+
+    async def direct() -> str:
+        async with connect(
+            f"ws://127.0.0.1:{server.viser_port}", subprotocols=[f"viser-v{viser.__version__}"], proxy=None
+        ) as ws:  # type: ignore[list-item]
+            try:
+                async with asyncio.timeout(5.0):
+                    await ws.send(msgspec.msgpack.encode(CAMERA_MESSAGE))
+                    async for _ in ws:
+                        pass
+            except TimeoutError:
+                return "still open after 5 s"
+            except websockets.ConnectionClosed:
+                pass
+            return f"closed with {ws.close_code}"
+
+    assert asyncio.run(direct()) == "closed with 1008"
+
+
+def test_six_concurrent_recording_clients_get_one_recording_and_their_own_answers(server: Server) -> None:
+    """The finding: 5 of 24 concurrent start replies named another client's run. One recording at a time now."""
+    for _ in range(4):  # 24 starts in all, as in the finding
+        barrier = threading.Barrier(6)
+        answers: list[httpx.Response] = []
+
+        def start(barrier: threading.Barrier = barrier, answers: list[httpx.Response] = answers) -> None:
+            with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", timeout=10.0) as own:
+                barrier.wait(timeout=10.0)
+                r = own.post("/api/runs/start", json={"decimation": 100, "note": "concurrent"})
+            answers.append(r)  # list.append is atomic
+
+        threads = [threading.Thread(target=start) for _ in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=20.0)
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [200, 409, 409, 409, 409, 409], [r.text[:200] for r in answers]
+        (winner,) = [r.json() for r in answers if r.status_code == 200]
+        assert winner["meta"]["run_id"] == winner["run_id"] == server.client.get("/api/metrics").json()["recording"]
+        for r in answers:
+            if r.status_code == 409:
+                assert "one recording at a time" in r.json()["detail"] and winner["run_id"] not in r.json()["detail"]
+        stop = server.client.post("/api/runs/stop", json={"run_id": winner["run_id"]})
+        assert stop.status_code == 200 and not stop.json()["recording"] and stop.json()["meta"]["stopped_utc"]
+
+
+def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
+    """The finding: a NaN from the Handle k slider was shared by all clients; then every other drag gave 0 N,
+    a drag in progress kept its last force, and pose updates dropped to 6/s."""
+    wait_until_quiet(server)
+    tcp = server.client.get("/api/state").json()["tcp_m"]["left"]
+    gains = server.client.get("/api/gains").json()["gains"]
+
+    async def scenario() -> dict[str, Any]:
+        a, b = SceneClient(server.port), SceneClient(server.port)
+        for c in (a, b):
+            await c.connect()
+            await c.send_camera()
+        await a.wait_for_gui(HANDLE_K_LABEL)
+        await a.wait_for_gui("K_q [Nm/rad]")
+        await b.wait_for_control("/left/handle")
+        for value in (float("nan"), float("inf"), -5.0, 1e9):
+            await a.set_gui(HANDLE_K_LABEL, value)
+            await a.set_gui("K_q [Nm/rad]", value)
+        await a.receive(0.5)
+        held = (tcp[0], tcp[1] + 0.05, tcp[2])  # 5 cm: 10 N at B's own 200 N/m
+        await b.drag("/left/handle", held, "start")
+        await b.drag("/left/handle", held)
+        windows = await b.receive(1.0)
+        during = server.client.get("/api/metrics").json()
+        await b.drag("/left/handle", held, "end")
+        await b.receive(0.5)
+        after = server.client.get("/api/metrics").json()
+        for c in (a, b):
+            await c.close()
+        return {"during": during, "after": after, "windows_per_s": windows / 1.0}
+
+    out = asyncio.run(scenario())
+    applied = out["during"]["applied_n"][0]
+    assert 1.0 < applied < 15.0, out["during"]  # B's drag pulls (at most 10 N at 200 N/m; the arm yields)
+    assert out["after"]["applied_n"][0] == 0.0  # and the release removes it
+    assert out["windows_per_s"] > 10.0  # pose updates kept flowing
+    assert server.client.get("/api/gains").json()["gains"] == gains  # the gain slider refused every value
+    health = server.client.get("/api/health").json()
+    assert health["ready"], health
 
 
 # -- the process ----------------------------------------------------------------------------------
