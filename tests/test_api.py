@@ -8,11 +8,13 @@ process, so what the tests measure of it is what a user of the demo gets.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import csv
 import io
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -628,6 +630,85 @@ def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
     assert server.client.get("/api/gains").json()["gains"] == gains  # the gain slider refused every value
     health = server.client.get("/api/health").json()
     assert health["ready"], health
+
+
+def test_a_server_bound_beyond_loopback_needs_its_token_from_everyone(server: Server, tmp_path: Path) -> None:
+    """Bound to 0.0.0.0 (tested over 127.0.0.1 only): the URL with ?token= is printed; without it 401/403."""
+    data = tmp_path / "data"
+    data.mkdir()
+    for cmp_file in server.data.glob("cmp_*.npz"):
+        shutil.copy(cmp_file, data / cmp_file.name)
+    port, viser_port = free_port(), free_port()
+    token = "a-test-token-0123456789"
+    cmd = [*serve_command(port, viser_port, data)]
+    cmd[cmd.index("serve") + 1 : cmd.index("serve") + 1] = ["--host", "0.0.0.0"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "BIMANUAL_CMP_TOKEN": token}
+    log = tmp_path / "server.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=out, env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=10.0) as c:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while time.monotonic() < deadline:
+                with contextlib.suppress(httpx.TransportError):
+                    if c.get("/api/health", headers={"Authorization": f"token {token}"}).json().get("ready"):
+                        break
+                time.sleep(0.2)
+            text = log.read_text()
+            assert f"landing page: http://127.0.0.1:{port}/?token={token}" in text
+            assert "warning: bound to 0.0.0.0" in text
+            assert c.get("/api/health").status_code == 401
+            assert c.get("/").status_code == 401
+            assert c.get("/api/health", params={"token": "wrong-token"}).status_code == 403
+            assert c.post("/api/control", json={"action": "pause"}).status_code == 401
+            first = c.get("/", params={"token": token})
+            assert first.status_code == 200 and "bimanual_cmp_token" in first.headers["set-cookie"]
+            assert "HttpOnly" in first.headers["set-cookie"] and "SameSite=Strict" in first.headers["set-cookie"]
+            with httpx.Client(base_url=base, timeout=10.0, cookies={"bimanual_cmp_token": token}) as browser:
+                assert browser.get("/api/health").json()["ready"]
+                assert browser.post("/api/control", json={"action": "resume"}).status_code == 200
+                assert browser.get("/api/health", headers={"Host": "evil.example"}).status_code == 403
+            assert handshake_status(SceneClient(port)) == 403  # the websocket needs it too
+            assert handshake_status(SceneClient(port, token="wrong-token")) == 403
+            assert handshake_status(SceneClient(port, token=token)) == 101
+    finally:
+        stop_server(proc)
+
+
+def test_the_token_comes_from_the_flag_the_environment_or_is_generated(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.server.app import resolve_token
+
+    monkeypatch.delenv("BIMANUAL_CMP_TOKEN", raising=False)
+    assert resolve_token("127.0.0.1", None) is None  # loopback: no token unless asked for
+    assert resolve_token("127.0.0.1", "given-token") == "given-token"
+    generated = resolve_token("0.0.0.0", None)
+    assert generated is not None and len(generated) >= 24 and generated != resolve_token("0.0.0.0", None)
+    monkeypatch.setenv("BIMANUAL_CMP_TOKEN", "from-the-env")
+    assert resolve_token("0.0.0.0", None) == "from-the-env"
+    assert resolve_token("::", "flag-wins-here") == "flag-wins-here"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--token", "short"],
+        ["--token", "has space in it"],
+        ["--allow-host", "*"],
+        ["--host", "http://x"],
+        ["--run-max-mb", "0"],
+        ["--run-max-s", "nan"],
+        ["--runs-keep", "0"],
+        ["--runs-keep-mb", "-1"],
+        ["--run-min-free-mb", "abc"],
+    ],
+    ids=lambda a: " ".join(a),
+)
+def test_serve_refuses_bad_flags_before_starting(args: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["serve", *args])
+    assert exit_.value.code == 2
+    assert "error:" in capsys.readouterr().err
 
 
 # -- the process ----------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ class Server:
     proc: subprocess.Popen[bytes]
     client: httpx.Client
     base: str
-    viser_port: int | None
+    scene_url: str | None
     log: Path
     errors: list[str] = field(default_factory=list)
 
@@ -92,7 +92,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
             if health["ready"]:
                 break
             time.sleep(0.1)
-        yield Server(proc, client, base, health["viser_port"], log)
+        yield Server(proc, client, base, health["scene_url"], log)
     finally:
         client.close()
         stop_server(proc)
@@ -190,19 +190,19 @@ def test_push_form_and_recording(page: Page, server: Server) -> None:
 
 
 def test_landing_page_embeds_the_scene(page: Page, server: Server) -> None:
-    if server.viser_port is None:
-        pytest.skip("the server runs without the 3D scene (app/server/scene.py missing or failing)")
+    if server.scene_url is None:
+        pytest.skip("the server runs without the 3D scene (app/server/scene missing or failing)")
     open_landing(page, server, query="")
-    url = f"http://127.0.0.1:{server.viser_port}/"
+    url = server.scene_url  # on the main port
     expect(page.locator("#scene-frame iframe")).to_have_attribute("src", url, timeout=UI_TIMEOUT_MS)
     expect(page.locator("#scene-link")).to_have_attribute("href", url)
     expect(page.locator("#scene-link")).to_be_visible()
 
 
 def test_scene_page_renders(page: Page, server: Server) -> None:
-    if server.viser_port is None:
-        pytest.skip("the server runs without the 3D scene (app/server/scene.py missing or failing)")
-    page.goto(f"http://127.0.0.1:{server.viser_port}/")
+    if server.scene_url is None:
+        pytest.skip("the server runs without the 3D scene (app/server/scene missing or failing)")
+    page.goto(server.scene_url)
     canvas = page.locator("canvas").first
     expect(canvas).to_be_visible(timeout=30_000)
     box = canvas.bounding_box()
