@@ -1,66 +1,222 @@
-"""Property-based fuzzing of the whole API from its OpenAPI schema (schemathesis): never a 5xx.
+"""Fuzzing the real ``serve`` process over a socket: never a 5xx, and the loop survives.
 
-The app runs in-process (ASGI) around a live session whose loop thread keeps stepping, so every
-generated request, valid or not, goes through the same code as in the demo. Afterwards the loop must
-still be running and the plant state finite.
+- Schemathesis, positive and negative mode, every operation of the OpenAPI schema.
+- Schemathesis stateful: sequences that follow the schema's links (start a run -> stop it / get it /
+  download it), so the run-id paths are reached with real ids, not only random 404s.
+- A fuzzer for the scene's GUI messages over the websocket: random values (NaN, inf, huge, wrong
+  types, unknown choices) for every GUI input a browser is sent, and random drags.
+
+Afterwards the loop must still be ready, ticking, and the gains within their bounds.
 """
 
 from __future__ import annotations
 
+import asyncio
+import os
+import random
+import subprocess
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
-import numpy as np
+import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
+from hypothesis.errors import Unsatisfiable
+from schemathesis.generation import GenerationMode
+from serving import serve_command, stop_server
 
+from app.controller import GAIN_BOUNDS
 from app.learning import cmp_filename
-from app.server import STATIC_DIR
-from app.server.api import create_app
-from app.server.runlog import RunStore
-from app.server.session import LiveSession
-from app.server.state import ServerState
+from app.loadtest import SceneClient, free_port
+
+REPO = Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 90.0
+
+
+@dataclass
+class Served:
+    proc: subprocess.Popen[bytes]
+    base: str
+    port: int
+    log: Path
 
 
 @pytest.fixture(scope="module")
-def live(robot, short_cmp, short_reference, tmp_path_factory):  # type: ignore[no-untyped-def]
-    data = tmp_path_factory.mktemp("fuzz")
+def served(short_cmp, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:  # type: ignore[no-untyped-def]
+    tmp = tmp_path_factory.mktemp("fuzz")
+    data, log = tmp / "data", tmp / "server.log"
+    data.mkdir()
     short_cmp[0].save(data / cmp_filename(2.5, False))
-    state = ServerState(data_dir=data, runs=RunStore(data / "runs"))
-    session = LiveSession(robot, short_cmp[0], state.runs, reference=short_reference)
-    session.start()
-    state.session, state.status = session, "running"
-    yield create_app(state, STATIC_DIR), session
-    session.stop()
+    port, viser_port = free_port(), free_port()
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            serve_command(port, viser_port, data), cwd=REPO, stdout=out, stderr=out, env={**os.environ}
+        )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not ready(base):
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text(errors="replace")
+            time.sleep(0.2)
+        yield Served(proc, base, port, log)
+    finally:
+        stop_server(proc)
 
 
-def test_no_request_makes_a_server_error(live) -> None:  # type: ignore[no-untyped-def]
-    schema = schemathesis.openapi.from_asgi("/openapi.json", live[0])
+def ready(base: str) -> bool:
+    try:
+        return bool(httpx.get(f"{base}/api/health", timeout=5.0).json().get("ready"))
+    except (httpx.HTTPError, ValueError):
+        return False
+
+
+def server_error(response: Any) -> str | None:
+    """A description of a response that is a server error (a 503 saying the loop stalls is not one)."""
+    if response.status_code < 500:
+        return None
+    if response.status_code == 503 and "control loop" in response.text:
+        return None  # health told the truth about a busy machine; not a bug of the request
+    return f"{response.status_code} {response.text[:200]}"
+
+
+@pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE], ids=lambda m: m.value)
+def test_no_request_makes_a_server_error(served: Served, mode: GenerationMode) -> None:
+    schema = schemathesis.openapi.from_url(f"{served.base}/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
-    assert len(operations) >= 15  # every endpoint of the API is fuzzed
+    assert len(operations) >= 17  # every endpoint of the API is fuzzed
     failures: list[str] = []
     statuses: list[int] = []
+    fuzzed: list[str] = []
     for operation in operations:
 
-        @given(case=operation.as_strategy())
-        @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+        @given(case=operation.as_strategy(generation_mode=mode))
+        @settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
         def fuzz(case) -> None:  # type: ignore[no-untyped-def]
-            response = case.call()
+            response = case.call(base_url=served.base, timeout=10.0)
             statuses.append(response.status_code)
-            if response.status_code >= 500:
-                failures.append(f"{case.method} {case.formatted_path}: {response.status_code} {response.text[:200]}")
+            if (problem := server_error(response)) is not None:
+                failures.append(f"{case.method} {case.formatted_path}: {problem}")
 
-        fuzz()
+        try:
+            fuzz()
+        except Unsatisfiable:  # negative mode: an operation without parameters or body has nothing to break
+            assert mode is GenerationMode.NEGATIVE
+            continue
+        fuzzed.append(operation.path)
     assert not failures, failures
-    assert len(statuses) > 5 * len(operations)  # many requests really went through
-    assert any(400 <= code < 500 for code in statuses)  # including refused ones
+    assert len(fuzzed) >= (8 if mode is GenerationMode.NEGATIVE else len(operations))
+    assert len(statuses) > 5 * len(fuzzed)  # many requests really went through
+    if mode is GenerationMode.NEGATIVE:
+        assert sum(400 <= code < 500 for code in statuses) > len(statuses) / 2  # and were refused
+    else:
+        assert sum(code == 200 for code in statuses) > len(operations)
 
 
-def test_the_loop_survived_the_fuzzing(live) -> None:  # type: ignore[no-untyped-def]
-    _, session = live
-    assert session.running
-    before = session.stats.ticks
+def stop_open_recording(base: str) -> None:
+    """The stateless fuzzing may have left a recording open (one at a time: starts would all be 409)."""
+    recording = httpx.get(f"{base}/api/metrics", timeout=5.0).json()["recording"]
+    if recording is not None:
+        assert httpx.post(f"{base}/api/runs/stop", json={"run_id": recording}, timeout=10.0).status_code == 200
+
+
+def test_stateful_sequences_follow_the_run_links_without_server_errors(served: Served) -> None:
+    stop_open_recording(served.base)
+    schema = schemathesis.openapi.from_url(f"{served.base}/openapi.json")
+    calls: list[tuple[str, str, int]] = []
+    failures: list[str] = []
+    base_machine: Any = schema.as_state_machine()
+
+    class Machine(base_machine):  # type: ignore[misc, valid-type]
+        def get_call_kwargs(self, case: Any) -> dict[str, Any]:
+            return {"base_url": served.base, "timeout": 10.0}
+
+        def validate_response(self, response: Any, case: Any, additional_checks: Any = None, **kwargs: Any) -> None:
+            calls.append((case.method, case.operation.path, response.status_code))
+            if (problem := server_error(response)) is not None:
+                failures.append(f"{case.method} {case.formatted_path}: {problem}")
+
+    Machine.run(
+        settings=settings(
+            max_examples=40,
+            stateful_step_count=6,
+            deadline=None,
+            suppress_health_check=list(HealthCheck),
+            derandomize=True,
+        )
+    )
+    assert not failures, failures
+    ok = {(m, p) for m, p, code in calls if code == 200}
+    starts = sorted({code for m, p, code in calls if p == "/api/runs/start"})
+    print(f"\n{len(calls)} calls; start answered {starts}; 200 on {sorted(ok)}")
+    assert ("POST", "/api/runs/start") in ok, starts
+    followed = {("GET", "/api/runs/{run_id}"), ("GET", "/api/runs/{run_id}/csv"), ("POST", "/api/runs/stop")}
+    assert ok & followed, sorted(set(calls))[:30]  # a real run id went from start to the next operation
+
+
+def test_random_gui_messages_over_the_websocket_break_nothing(served: Served) -> None:
+    """Every GUI input a browser is sent gets random and hostile values; drags go anywhere."""
+    rng = random.Random(11)
+    hostile: list[Any] = [float("nan"), float("inf"), -float("inf"), 1e308, -1e308, 0, -1, True, "abc", None, [], {}]
+
+    async def fuzz() -> dict[str, Any]:
+        clients = [SceneClient(served.port) for _ in range(2)]
+        for c in clients:
+            await c.connect()
+            await c.send_camera()
+        await clients[0].wait_for_gui("Handle k [N/m]")
+        await clients[0].wait_for_control("/left/handle")
+        labels = sorted(clients[0].gui)
+        sent = 0
+        for _ in range(300):
+            c = rng.choice(clients)
+            if rng.random() < 0.2 and c.controls:
+                name = rng.choice(sorted(c.controls))
+                position = tuple(rng.choice([rng.uniform(-2, 2), float("nan"), 1e12]) for _ in range(3))
+                await c.drag(name, position, rng.choice(["start", "update", "update", "end"]))  # type: ignore[arg-type]
+            else:
+                label = rng.choice(labels)
+                value = rng.choice([*hostile, rng.uniform(-1e4, 1e4), "force", "displacement"])
+                if label in c.gui:
+                    await c.set_gui(label, value)
+            sent += 1
+            if sent % 25 == 0:
+                await c.receive(0.05)
+        for c in clients:
+            await c.drag("/left/handle", (0.0, 0.0, 0.0), "end")
+            await c.drag("/right/handle", (0.0, 0.0, 0.0), "end")
+        await clients[0].receive(1.0)
+        windows = await clients[1].receive(1.0)
+        for c in clients:
+            await c.close()
+        return {"labels": labels, "sent": sent, "windows_per_s": windows}
+
+    out = asyncio.run(fuzz())
+    assert len(out["labels"]) >= 8 and out["sent"] == 300
+    assert out["windows_per_s"] > 10  # the scene still streams to a client
+    deadline = time.monotonic() + 10.0
+    while not ready(served.base):
+        assert time.monotonic() < deadline, "the loop did not recover from the GUI fuzzing"
+        time.sleep(0.2)
+    gains = httpx.get(f"{served.base}/api/gains", timeout=5.0).json()["gains"]
+    for name, value in gains.items():
+        lo, hi = GAIN_BOUNDS[name]
+        assert lo <= value <= hi, (name, value)
     time.sleep(0.5)
-    assert session.stats.ticks - before > 200  # still stepping (>400 Hz even on a busy CI machine)
-    snap = session.snapshot()
-    assert np.all(np.isfinite(snap.q)) and np.all(np.isfinite(snap.terms["tau_u"]))
+    metrics = httpx.get(f"{served.base}/api/metrics", timeout=5.0).json()
+    assert metrics["applied_n"] == [0.0, 0.0]  # every drag ended: nothing left applied
+
+
+def test_the_loop_survived_the_fuzzing(served: Served) -> None:
+    assert served.proc.poll() is None
+    first = httpx.get(f"{served.base}/api/metrics", timeout=5.0).json()["loop"]["ticks"]
+    time.sleep(1.0)
+    after = httpx.get(f"{served.base}/api/metrics", timeout=5.0).json()["loop"]["ticks"]
+    assert after - first > 400  # still stepping (>400 Hz even on a busy machine)
+    health = httpx.get(f"{served.base}/api/health", timeout=5.0).json()
+    assert health["ready"] and health["loop_restarts"] == 0, health
+    log = served.log.read_text(errors="replace")
+    assert f'File "{REPO / "app"}' not in log  # no traceback through our code (viser logs its own type casts)

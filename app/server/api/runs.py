@@ -41,6 +41,13 @@ RECORDING_RESPONSES: dict[int | str, dict[str, Any]] = {
     507: {"model": ErrorResponse, "description": "the data folder is full or cannot be written"},
 }
 
+#: OpenAPI links from a started run to the operations that take its id (schemathesis' stateful tests follow them).
+RUN_LINKS = {
+    "StopRun": {"operationId": "stop_run", "requestBody": {"run_id": "$response.body#/run_id"}},
+    "GetRun": {"operationId": "get_run", "parameters": {"run_id": "$response.body#/run_id"}},
+    "GetRunCsv": {"operationId": "get_run_csv", "parameters": {"run_id": "$response.body#/run_id"}},
+}
+
 router = APIRouter(prefix="/api", tags=["runs"])
 
 
@@ -70,7 +77,12 @@ def list_runs(state: State) -> RunListResponse:
     )
 
 
-@router.post("/runs/start", response_model=RecordingResponse, responses=RECORDING_RESPONSES)
+@router.post(
+    "/runs/start",
+    response_model=RecordingResponse,
+    responses={**RECORDING_RESPONSES, 200: {"description": "the run this request started", "links": RUN_LINKS}},
+    operation_id="start_run",
+)
 def start_run(state: State, s: Session, body: RecordingRequest) -> RecordingResponse:
     """Start recording a run log; the answer names the run this request started (409 if one is open)."""
     seq = send(s, StartRecording(body.decimation, body.note))
@@ -83,7 +95,12 @@ def start_run(state: State, s: Session, body: RecordingRequest) -> RecordingResp
     return RecordingResponse(run_id=result.run_id, recording=True, meta=run_meta(state, result.run_id))
 
 
-@router.post("/runs/stop", response_model=RecordingResponse, responses=RECORDING_RESPONSES)
+@router.post(
+    "/runs/stop",
+    response_model=RecordingResponse,
+    responses={**RECORDING_RESPONSES, 200: {"description": "the run, stopped", "links": RUN_LINKS}},
+    operation_id="stop_run",
+)
 def stop_run(state: State, s: Session, body: StopRequest) -> RecordingResponse:
     """Stop the recording ``run_id``; answers once its file and metadata are complete."""
     run_id = body.run_id
@@ -101,7 +118,7 @@ def stop_run(state: State, s: Session, body: StopRequest) -> RecordingResponse:
     return RecordingResponse(run_id=run_id, recording=s.snapshot().recording == run_id, meta=meta)
 
 
-@router.get("/runs/{run_id}", response_model=RunMeta, responses=RUN_RESPONSES)
+@router.get("/runs/{run_id}", response_model=RunMeta, responses=RUN_RESPONSES, operation_id="get_run")
 def get_run(state: State, run_id: RunId) -> RunMeta:
     """A run's metadata (columns, rows, decimation, note, status, ...)."""
     return run_meta(state, run_id)
@@ -111,6 +128,7 @@ def get_run(state: State, run_id: RunId) -> RunMeta:
     "/runs/{run_id}/csv",
     response_class=Response,
     responses={200: {"content": {"text/csv": {}}, "description": "the log up to its complete lines"}, **RUN_RESPONSES},
+    operation_id="get_run_csv",
 )
 def get_run_csv(state: State, run_id: RunId) -> Response:
     """Download a run log as CSV (one header line, then one line per recorded tick)."""
