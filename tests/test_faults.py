@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from serving import serve_command
 
+from app.cmp.store import cmp_filename
 from app.errors import DivergenceError, StorageError, UnknownNameError
-from app.learning import cmp_filename
 from app.loadtest import free_port
 from app.robot import Robot
 from app.server.protocol import SetHandleForce, StartRecording, StopRecording

@@ -29,8 +29,8 @@ from hypothesis.errors import Unsatisfiable
 from schemathesis.generation import GenerationMode
 from serving import serve_command, stop_server
 
-from app.controller import GAIN_BOUNDS
-from app.learning import cmp_filename
+from app.cmp.store import cmp_filename
+from app.control import GAIN_LIMITS
 from app.loadtest import SceneClient, free_port
 
 REPO = Path(__file__).resolve().parent.parent
@@ -203,8 +203,7 @@ def test_random_gui_messages_over_the_websocket_break_nothing(served: Served) ->
         time.sleep(0.2)
     gains = httpx.get(f"{served.base}/api/gains", timeout=5.0).json()["gains"]
     for name, value in gains.items():
-        lo, hi = GAIN_BOUNDS[name]
-        assert lo <= value <= hi, (name, value)
+        assert GAIN_LIMITS[name].low <= value <= GAIN_LIMITS[name].high, (name, value)
     time.sleep(0.5)
     metrics = httpx.get(f"{served.base}/api/metrics", timeout=5.0).json()
     assert metrics["applied_n"] == [0.0, 0.0]  # every drag ended: nothing left applied

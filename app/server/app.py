@@ -103,7 +103,8 @@ def run_session(
     """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
     from tqdm import tqdm
 
-    from app.learning import cmp_filename, load_or_learn
+    from app.cmp.store import cmp_filename
+    from app.learning import load_or_learn
     from app.robot import DEFAULT_LOAD_KG
     from app.server.remote import SessionProcess
     from app.server.session import LiveSession, SessionAPI
@@ -184,7 +185,7 @@ def resolve_token(host: str, given: str | None) -> str | None:
 
 def serve(options: ServeOptions) -> int:
     """Run the live demo until Ctrl-C; returns the process exit code (2: bad data folder or busy port)."""
-    from app.learning import data_dir
+    from app.cmp.store import data_dir
 
     try:
         folder = data_dir(options.data)

@@ -20,9 +20,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from app.controller import Gains, Switches, VftTranslation
+from app.control import Gains, Switches, VftTranslation
 from app.errors import InputError
-from app.experiment import PushProfile
+from app.sim import PushProfile
 
 
 # -- commands --------------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import Depends, HTTPException, Request
 
-from app.controller import VARIANTS, Gains, Switches
+from app.control import Gains, Switches
 from app.errors import BimanualCmpError, InputError, ModelMismatchError, StorageError, UnknownNameError
 from app.server.api.schemas import GainsModel, SwitchesModel, ValidationIssue
 from app.server.protocol import Command, CommandResult, Snapshot
@@ -109,14 +109,6 @@ def finite(value: float) -> float:
 def vec(a: np.ndarray) -> list[float]:
     """A 1-D array as a list of JSON-safe floats."""
     return [finite(v) for v in np.asarray(a, dtype=float).ravel()]
-
-
-def variant_of(switches: Switches) -> str | None:
-    """The name of the paper's variant these switches form, if any."""
-    for name, sw in VARIANTS.items():
-        if tuple(sw) == tuple(switches):
-            return name
-    return None
 
 
 def switches_model(switches: Switches) -> SwitchesModel:

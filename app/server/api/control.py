@@ -6,10 +6,9 @@ from dataclasses import fields, replace
 
 from fastapi import APIRouter
 
-from app.controller import VARIANTS, Gains, Switches
+from app.control import VARIANTS, Gains, Switches, variant_of
 from app.errors import InputError
-from app.experiment import PushProfile
-from app.server.api.common import Session, finite, gains_model, submit, switches_model, variant_of, vec
+from app.server.api.common import Session, finite, gains_model, submit, switches_model, vec
 from app.server.api.schemas import (
     SESSION_RESPONSES,
     ControlRequest,
@@ -31,6 +30,7 @@ from app.server.protocol import (
     SetSwitches,
     SetTranslation,
 )
+from app.sim import PushProfile
 
 router = APIRouter(prefix="/api", tags=["control"], responses=SESSION_RESPONSES)
 

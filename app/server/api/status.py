@@ -7,8 +7,9 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request
 
 from app import __version__
+from app.control import variant_of
 from app.robot import ARMS
-from app.server.api.common import Session, State, finite, gains_model, switches_model, variant_of, vec
+from app.server.api.common import Session, State, finite, gains_model, switches_model, vec
 from app.server.api.schemas import (
     SESSION_RESPONSES,
     ArmVectors,

@@ -15,13 +15,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, get_args
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 from viser import uplot
 
-from app.controller import GAIN_BOUNDS, Gains, Switches, VftTranslation
+from app.control import GAIN_LIMITS, VFT_TRANSLATIONS, Gains, Switches
 from app.errors import InputError
 from app.server.protocol import (
     Pause,
@@ -49,14 +49,8 @@ PLOT_SECONDS = 10.0
 USER_EDIT_HOLD_S = 0.5
 EVENTS_SHOWN = 5
 SWITCH_NAMES = tuple(Switches._fields)
-TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
-#: Gain sliders: field of Gains -> (label, step); their ranges are app.controller.GAIN_BOUNDS.
-GAIN_SLIDERS: dict[str, tuple[str, float]] = {
-    "K_q_nm_per_rad": ("K_q [Nm/rad]", 1.0),
-    "K_abs_pos_n_per_m": ("K_abs position [N/m]", 1.0),
-    "K_rel_pos_n_per_m": ("K_rel position [N/m]", 10.0),
-    "K_rel_rot_nm_per_rad": ("K_rel rotation [Nm/rad]", 0.5),
-}
+#: The gains with a slider; range, step and label are app.control.GAIN_LIMITS'.
+GAIN_SLIDERS = ("K_q_nm_per_rad", "K_abs_pos_n_per_m", "K_rel_pos_n_per_m", "K_rel_rot_nm_per_rad")
 PLOT_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c")
 
 
@@ -66,8 +60,8 @@ def assign(handle: Any, value: Any) -> None:
 
 
 def valid_gain(field: str, value: Any) -> bool:
-    """Whether value is a finite number within GAIN_BOUNDS[field]."""
-    lo, hi = GAIN_BOUNDS[field]
+    """Whether value is a finite number within GAIN_LIMITS[field]."""
+    lo, hi = GAIN_LIMITS[field].low, GAIN_LIMITS[field].high
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and lo <= value <= hi
 
 
@@ -112,7 +106,9 @@ class SceneGui:
                 box = gui.add_checkbox(name, bool(getattr(snap.switches, name)))
                 box.on_update(self._switch_callback(name))
                 self.gui_switches[name] = box
-            self.gui_translation = gui.add_dropdown("tau_vft copies", TRANSLATIONS, initial_value=snap.vft_translation)
+            self.gui_translation = gui.add_dropdown(
+                "tau_vft copies", VFT_TRANSLATIONS, initial_value=snap.vft_translation
+            )
             self._good["translation"] = snap.vft_translation
 
             @self.gui_translation.on_update
@@ -120,10 +116,12 @@ class SceneGui:
                 self.on_translation_changed(event.target.value)
 
         with gui.add_folder("Gains", order=20):
-            for field, (label, step) in GAIN_SLIDERS.items():
-                lo, hi = GAIN_BOUNDS[field]
-                value = float(np.clip(getattr(snap.gains, field), lo, hi))
-                slider = gui.add_slider(label, min=lo, max=hi, step=step, initial_value=value)
+            for field in GAIN_SLIDERS:
+                limit = GAIN_LIMITS[field]
+                value = float(np.clip(getattr(snap.gains, field), limit.low, limit.high))
+                slider = gui.add_slider(
+                    limit.label, min=limit.low, max=limit.high, step=limit.step, initial_value=value
+                )
                 slider.on_update(self._gain_callback(field))
                 self.gui_gains[field] = slider
         with gui.add_folder("Run", order=30):
@@ -216,7 +214,7 @@ class SceneGui:
         session = self._state.session
         if session is None or self._in_sync():
             return None
-        if translation not in TRANSLATIONS:
+        if translation not in VFT_TRANSLATIONS:
             self._restore(getattr(self, "gui_translation", None), self._good.get("translation"))
             return None
         self._good["translation"] = translation
