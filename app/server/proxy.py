@@ -100,7 +100,7 @@ async def scene_socket(websocket: WebSocket) -> None:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, websockets.WebSocketException):
                 await task
-    with contextlib.suppress(RuntimeError):  # already closed by the browser
+    with contextlib.suppress(RuntimeError, WebSocketDisconnect):  # the browser may have gone already
         await websocket.close()
 
 
