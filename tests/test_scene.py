@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from app.cmp import CMP
-from app.control import Reference, reference_from_cmp
+from app.control import GAIN_LIMITS, Gains, Reference, reference_from_cmp
 from app.errors import InputError
 from app.learning import load_or_learn
 from app.loadtest import free_port
@@ -286,3 +286,81 @@ def test_translation_dropdown_and_api_field_select_the_force_translation(robot, 
     assert session.controller.config.vft_translation == "displacement"
     assert session.snapshot().vft_translation == "displacement"
     assert scene.gui.on_translation_changed("teleport") is None  # unknown names are not sent
+
+
+# -- a client cannot break the others --------------------------------------------------------------
+def test_handle_stiffness_is_per_client_and_refuses_non_finite_values(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    handles = scene.handles
+    for bad in (float("nan"), float("inf"), -1.0, 0.0, 1e9, True, "500"):
+        assert not handles.set_stiffness(1, bad)
+        assert handles.stiffness_of(1) == HANDLE_STIFFNESS_N_PER_M  # the previous value is kept
+    assert handles.set_stiffness(1, 500.0)
+    tcp = session.snapshot().tcp_m[0].copy()
+    offset = np.array([0.0, 0.02, 0.0])
+    f1 = handles.on_update(1, "left", tcp + offset)
+    f2 = handles.on_update(2, "left", tcp + offset)
+    assert f1 is not None and f2 is not None
+    np.testing.assert_allclose(f1, 500.0 * offset, atol=1e-9)  # client 1's own spring
+    np.testing.assert_allclose(f2, HANDLE_STIFFNESS_N_PER_M * offset, atol=1e-9)  # client 2 is unaffected
+
+
+def test_a_drag_whose_force_cannot_be_computed_is_released(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", 0)
+    tcp = session.snapshot().tcp_m[0].copy()
+    assert scene.handles.on_update(4, "left", tcp + np.array([0.0, 0.1, 0.0])) is not None
+    session.tick()
+    assert np.linalg.norm(session.plant.push_force_n("left")) > 5.0
+    assert scene.handles.on_update(4, "left", np.array([np.nan, 0.0, 0.0])) is None
+    assert handle_commands(sent)[-1] == SetHandleForce("viser-4", "left", None)  # released, not left applied
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("left"), np.zeros(3))
+    scene.handles.refresh(session.snapshot())
+    assert handle_commands(sent)[-1].force_n is None  # and the refresh does not bring it back
+
+
+def test_gui_values_that_are_not_valid_are_refused_and_the_control_restored(
+    session: LiveSession, state: ServerState, sent: list[Command]
+) -> None:
+    scene = SceneServer(state, "127.0.0.1", free_port())
+    try:
+        scene.start()
+        gui = scene.gui
+        before = session.snapshot().gains.K_q_nm_per_rad
+        n = len(sent)
+        for bad in (float("nan"), float("inf"), -3.0, 1e9):
+            assert gui.on_gain_changed("K_q_nm_per_rad", bad) is None
+            assert gui.gui_gains["K_q_nm_per_rad"].value == before  # back to the gain in force
+        assert gui.on_switch_changed("tau_vft", "yes") is None
+        assert gui.on_translation_changed("teleport") is None
+        assert gui.on_joint_changed("left/a99") is None
+        assert len(sent) == n  # nothing was sent
+        assert gui.on_gain_changed("K_q_nm_per_rad", 40.0) is not None and len(sent) == n + 1
+    finally:
+        scene.stop()
+
+
+@pytest.mark.parametrize("corner", ["stiffest", "softest"])
+def test_the_gain_limits_are_physically_safe(
+    robot_cmp_ref: tuple[Robot, CMP, Reference], tmp_path: Path, corner: str
+) -> None:
+    """The finding: K_q 0 or 5000 with zero damping gave endless safety-stop cycling. The corners of
+    GAIN_LIMITS (every stiffness at its top and the damping at its floor, or every gain at its bottom)
+    run 3 s of the task without a safety stop or a divergence."""
+    robot, cmp, reference = robot_cmp_ref
+    s = LiveSession(robot, cmp, RunStore(tmp_path / "runs"), reference=reference)
+    values = {
+        name: (limit.high if name.startswith("K_") else limit.low) if corner == "stiffest" else limit.low
+        for name, limit in GAIN_LIMITS.items()
+    }
+    s.submit(SetGains(Gains(**values)))
+    for _ in range(3000):
+        s.tick()
+    kinds = {e.kind for e in s.events_after(0)}
+    assert not kinds & {"safety_stop", "divergence", "command_error"}, s.events_after(0)
+    assert s.snapshot().gains == Gains(**values)
+    assert np.all(np.isfinite(s.snapshot().q))

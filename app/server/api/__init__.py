@@ -26,7 +26,7 @@ from app.errors import BimanualCmpError
 from app.server import proxy
 from app.server.api import cmps, control, runs, status
 from app.server.api.cmps import CMPCache
-from app.server.api.common import sanitize_issue, status_for
+from app.server.api.common import sanitize_issue, scrub_paths, status_for
 from app.server.api.schemas import ValidationErrorResponse
 from app.server.security import MAX_BODY_BYTES, AccessGuard, AccessPolicy, BodySizeLimit
 from app.server.state import ServerState
@@ -53,17 +53,9 @@ def create_app(state: ServerState, static_dir: Path, policy: AccessPolicy | None
     app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
     if policy is not None:
         app.add_middleware(AccessGuard, policy=policy)  # added last: it runs first
-    hidden = [str(state.data_dir), str(state.data_dir.resolve())]
-
-    def scrub(text: str) -> str:
-        """No absolute server paths in answers: the data folder is shown as <data>."""
-        for folder in hidden:
-            text = text.replace(folder, "<data>")
-        return text
-
     async def domain_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, BimanualCmpError)
-        return JSONResponse({"detail": scrub(str(exc))}, status_code=status_for(exc))
+        return JSONResponse({"detail": scrub_paths(state, str(exc))}, status_code=status_for(exc))
 
     async def validation_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)

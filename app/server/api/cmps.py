@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse
 
 from app.cmp import CMP
 from app.errors import BimanualCmpError, InputError, UnknownNameError
-from app.server.api.common import State
+from app.server.api.common import State, scrub_paths
 from app.server.api.schemas import (
     ERROR_RESPONSES,
     CMPDetail,
@@ -106,7 +106,7 @@ def list_cmps(state: State, request: Request) -> CMPListResponse:
         try:
             cmps.append(cmp_info(state, name, path, cache.load(path)))
         except BimanualCmpError as exc:
-            invalid.append(CMPFileProblem(name=name, reason=str(exc).replace(str(state.data_dir), "<data>")))
+            invalid.append(CMPFileProblem(name=name, reason=scrub_paths(state, str(exc))))
         except OSError as exc:
             invalid.append(CMPFileProblem(name=name, reason=reason_of(exc)))
     return CMPListResponse(cmps=cmps, invalid=invalid)

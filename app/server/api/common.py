@@ -52,6 +52,13 @@ def live_session(state: State) -> SessionAPI:
 Session = Annotated[SessionAPI, Depends(live_session)]
 
 
+def scrub_paths(state: ServerState, text: str) -> str:
+    """No absolute server paths in answers: the data folder is shown as <data>."""
+    for folder in {str(state.data_dir.resolve()), str(state.data_dir)}:
+        text = text.replace(folder, "<data>")
+    return text
+
+
 def submit(s: SessionAPI, *commands: Command) -> bool:
     """Queue commands and wait until a snapshot taken after them is published (True if it was).
 

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Request
 from app import __version__
 from app.control import variant_of
 from app.robot import ARMS
-from app.server.api.common import Session, State, finite, gains_model, switches_model, vec
+from app.server.api.common import Session, State, finite, gains_model, scrub_paths, switches_model, vec
 from app.server.api.schemas import (
     SESSION_RESPONSES,
     ArmVectors,
@@ -42,7 +42,8 @@ def health(state: State, request: Request) -> HealthResponse:
     status: str
     if s is None:
         status = state.status
-        ready, reason, loop, age, restarts, rate = False, state.error, "absent", None, 0, None
+        ready, loop, age, restarts, rate = False, "absent", None, 0, None
+        reason = None if state.error is None else scrub_paths(state, state.error)
         if reason is None and status != "error":
             reason = f"the live session is not ready: {status}"
     else:
@@ -59,7 +60,7 @@ def health(state: State, request: Request) -> HealthResponse:
         last_tick_age_s=None if age is None else finite(age),
         loop_restarts=restarts,
         learning_progress=finite(state.learning_progress),
-        error=state.error,
+        error=None if state.error is None else scrub_paths(state, state.error),
         scene_url=scene_url,
         viser_port=state.viser_port,
         scene_clients=state.scene_clients,

@@ -95,7 +95,7 @@ class SceneGui:
 
     # -- building ----------------------------------------------------------------------------------
     def build_status(self, gui: viser.GuiApi) -> None:
-        gui.configure_theme(control_layout="collapsible", control_width="medium", show_share_button=False)
+        gui.configure_theme(control_width="medium", show_share_button=False)
         self.gui_status = gui.add_markdown(self.status_text(), order=0)
         self.gui_progress = gui.add_progress_bar(100 * self._state.learning_progress, animated=True, order=1)
 
