@@ -74,7 +74,7 @@
       ui.ready = false;
       setEnabled(false);
     }
-    showScene(h.viser_port);
+    showScene(h.scene_url);
   }
 
   function setStatus(status, text) {
@@ -112,7 +112,7 @@
     showSceneLink(port);
   }
 
-  const sceneUrl = (port) => `${location.protocol}//${location.hostname}:${port}/`;
+  const sceneUrl = (url) => url; // /api/health gives the scene's address on this same port
 
   function showSceneLink(port) {
     const link = $("scene-link");
@@ -243,7 +243,7 @@
       const f = ev.target.elements;
       try {
         if (ui.recording) {
-          const r = await api("POST", "/api/runs/stop");
+          const r = await api("POST", "/api/runs/stop", { run_id: ui.recording });
           say(r.run_id ? `stopped ${r.run_id} (${r.meta ? r.meta.rows : "?"} rows)` : "nothing was recording", "ok");
           ui.recording = null;
         } else {
