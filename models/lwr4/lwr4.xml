@@ -2,6 +2,7 @@
   KUKA LWR-4 (7 revolute joints) with a payload held at the flange.
   Written for bimanual-cmp from the public facts in ../README.md: kinematics, limits and masses are
   KUKA's public numbers; inertias are cylinder approximations of each link (see README).
+  Each joint has a link-side torque sensor (a <torque> sensor at a site on its anchor, z along its axis).
   Every name here is bare (base, link1, a1, tcp, ...): the scene attaches two copies with the prefixes
   left/ and right/.
 -->
