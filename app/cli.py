@@ -1,4 +1,4 @@
-"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve."""
+"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve, sweep."""
 
 from __future__ import annotations
 
@@ -56,6 +56,16 @@ def direction(text: str) -> tuple[float, float, float]:
     if x == y == z == 0.0:
         raise argparse.ArgumentTypeError("the push direction must not be zero")
     return (x, y, z)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
 
 
 def port(text: str) -> int:
@@ -160,12 +170,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
     p.add_argument("--server", action="store_true", help="load-test a live server instead (loopback only)")
+    p.add_argument("--sweep", action="store_true", help="time the sweep engines instead: cases/s on 1 and 2 workers")
+    p.add_argument("--cases", type=positive_int, default=64, help="with --sweep: cases timed per run (default 64)")
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
     p.add_argument(
         "--browsers", type=int, default=0, help="with --server: headless Chromium pages showing the scene (default 0)"
     )
+
+    from app.sweep.engines import ENGINES
+
+    p = sub.add_parser("sweep", help="a grid of experiments from a TOML spec, on a process pool or Dask; resumable")
+    p.add_argument("spec", help="the spec (TOML; see README), or builtin:NAME, e.g. builtin:table_grid")
+    p.add_argument("--out", required=True, help="results folder; run again into it to resume")
+    p.add_argument("--engine", choices=ENGINES, default="local", help="local process pool (default) or Dask")
+    p.add_argument("--workers", type=positive_int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, help="with --engine dask: an existing scheduler, tcp://host:8786")
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
 
     add_serve_parser(sub)
     return parser
@@ -192,16 +215,6 @@ def token_text(text: str) -> str:
     if len(text) < 8 or not text.isprintable() or any(c.isspace() for c in text) or ";" in text:
         raise argparse.ArgumentTypeError("the token must be at least 8 printable characters without spaces or ';'")
     return text
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return value
 
 
 def add_serve_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -286,6 +299,19 @@ def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
         parser.error(str(exc))
 
 
+def check_output_folder(out: str, parser: argparse.ArgumentParser) -> None:
+    """--out must be a folder this user can write (created if missing); exit 2 with a message if not."""
+    from pathlib import Path
+
+    from app.cmp.store import writable_folder
+    from app.errors import StorageError
+
+    try:
+        writable_folder(Path(out), "output folder")
+    except StorageError as exc:
+        parser.error(f"--out {out}: {exc}")
+
+
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from tqdm import tqdm
 
@@ -327,15 +353,7 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
-    from pathlib import Path
-
-    from app.cmp.store import writable_folder
-    from app.errors import StorageError
-
-    try:
-        writable_folder(Path(args.out), "output folder")
-    except StorageError as exc:
-        parser.error(f"--out {args.out}: {exc}")
+    check_output_folder(args.out, parser)
     paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
     if args.grid:
         from app.grid import run_grid
@@ -349,6 +367,11 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
+    if args.sweep:
+        from app.sweep.bench import run_sweep_bench
+
+        print_result(run_sweep_bench(args.cases), args.json)
+        return 0
     if args.server:
         from app.loadtest import MAX_BROWSERS, MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
 
@@ -392,10 +415,30 @@ def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return serve(options)
 
 
+def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.sweep.run import run_sweep
+    from app.sweep.spec import load_spec
+
+    if args.scheduler is not None and args.engine != "dask":
+        parser.error("--scheduler needs --engine dask")
+    if args.scheduler is not None and args.workers is not None:
+        parser.error("--workers sizes a LocalCluster; the cluster at --scheduler has its own workers")
+    spec = load_spec(args.spec)
+    check_output_folder(args.out, parser)
+    try:
+        result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished cases are kept in {args.out}; run again to resume", file=sys.stderr)
+        return 130
+    print_result(result, args.json)
+    return 0
+
+
 COMMANDS = {
     "learn": cmd_learn,
     "experiment": cmd_experiment,
     "table": cmd_table,
     "bench": cmd_bench,
     "serve": cmd_serve,
+    "sweep": cmd_sweep,
 }

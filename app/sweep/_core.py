@@ -1,0 +1,30 @@
+"""Everything the sweep takes from the core, imported in this one place."""
+
+from __future__ import annotations
+
+from app.cmp.store import cmp_filename  # where the tests store a CMP
+from app.control import VARIANTS, ControllerConfig, Gains, Reference, reference_from_cmp, variant_switches
+from app.experiment import Episode, metrics, run_episode
+from app.learning import load_or_learn
+from app.robot import ARMS, Robot, RobotConfig
+from app.sim import PushProfile
+from app.trajectory import TaskSpec
+
+__all__ = [
+    "ARMS",
+    "VARIANTS",
+    "ControllerConfig",
+    "Episode",
+    "Gains",
+    "PushProfile",
+    "Reference",
+    "Robot",
+    "RobotConfig",
+    "TaskSpec",
+    "cmp_filename",
+    "load_or_learn",
+    "metrics",
+    "reference_from_cmp",
+    "run_episode",
+    "variant_switches",
+]
