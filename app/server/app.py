@@ -22,6 +22,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, Protocol
 
 from app.errors import BimanualCmpError, StorageError
+from app.robot import DEFAULT_LOAD_KG
 from app.server import STATIC_DIR
 from app.server.proxy import SCENE_PATH, guard_internal_port
 from app.server.runlog import RunLimits
@@ -99,13 +100,18 @@ def run_session(
     stopping: threading.Event,
     in_process: bool = False,
     redundant: bool = False,
+    load_kg: float = DEFAULT_LOAD_KG,
 ) -> None:
-    """Load or learn the CMP, then start the live session and publish it in state (background thread)."""
+    """Load or learn the CMP, then start the live session and publish it in state (background thread).
+
+    A load with no CMP of its own but a learned family around it (``learn --loads``) runs the CMP the
+    GPR predicts (app.family), stored beside the learned ones as ``*_gpr.npz`` for the session process.
+    """
     from tqdm import tqdm
 
+    from app.cli import describe_generalized
     from app.cmp.store import cmp_filename
-    from app.learning import load_or_learn
-    from app.robot import DEFAULT_LOAD_KG
+    from app.family import cmp_for_load
     from app.server.remote import SessionProcess
     from app.server.session import LiveSession, SessionAPI
 
@@ -117,12 +123,19 @@ def run_session(
             bar.append(tqdm(total=100, desc="learning the CMP", unit="%", file=sys.stderr, mininterval=0.5))
         bar[0].update(int(100 * state.learning_progress) - bar[0].n)  # update() honours mininterval
 
-    load_kg = DEFAULT_LOAD_KG  # the paper's task
     state.status = "learning"
     try:
         if not (folder / cmp_filename(load_kg, redundant)).exists():
-            print("no stored CMP: learning it (a few seconds)...", flush=True)
-        robot, cmp, path = load_or_learn(load_kg, redundant, folder=folder, progress=progress)
+            print("no stored CMP for this load: generalizing or learning it (a few seconds)...", flush=True)
+        robot, chosen = cmp_for_load(load_kg, redundant, folder, progress)
+        cmp = chosen.cmp
+        if chosen.path is None:
+            path = folder / cmp_filename(load_kg, redundant).replace(".npz", "_gpr.npz")
+            cmp.save(path)
+            print(describe_generalized(load_kg, chosen), flush=True)
+            state.extra.update(cmp_source="generalized", gpr_torque_std_nm=f"{chosen.torque_std_nm:.3g}")
+        else:
+            path = chosen.path
         if bar:
             bar[0].update(100 - bar[0].n)
             bar[0].close()
@@ -163,6 +176,7 @@ class ServeOptions:
         token: the token every request needs (None: $BIMANUAL_CMP_TOKEN; generated when bound beyond loopback).
         allow_hosts: further names the Host header may carry.
         limits: recording caps, free space and retention.
+        load_kg: the load per arm [kg] (learned, or generalized from a learned family: run_session).
     """
 
     host: str = "127.0.0.1"
@@ -173,6 +187,7 @@ class ServeOptions:
     token: str | None = None
     allow_hosts: tuple[str, ...] = ()
     limits: RunLimits = field(default_factory=RunLimits)
+    load_kg: float = DEFAULT_LOAD_KG
 
 
 def resolve_token(host: str, given: str | None) -> str | None:
@@ -215,7 +230,10 @@ def serve(options: ServeOptions) -> int:
     lock, stopping = threading.Lock(), threading.Event()
     # the learning thread starts the loop process; both keep this thread's priority ...
     worker = threading.Thread(
-        target=run_session, args=(state, folder, lock, stopping, False, options.redundant), name="learn", daemon=True
+        target=run_session,
+        args=(state, folder, lock, stopping, False, options.redundant, options.load_kg),
+        name="learn",
+        daemon=True,
     )
     worker.start()
     lower_web_priority()  # ... while the web side (this thread, and the threads it starts) yields to them

@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from app.control import GAIN_LIMITS, VARIANTS, Gains, VftTranslation
+from app.control import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS, Gains, VftTranslation
 from app.robot import ARMS
 from app.server.runlog import RUN_ID_PATTERN
 from app.server.security import MAX_BODY_BYTES
@@ -156,7 +156,7 @@ class StateResponse(BaseModel):
     safety_stop: bool
     switches: SwitchesModel
     variant: str | None = Field(description="the paper's variant these switches form, if any")
-    vft_translation: str = Field(description="what tau_vft copies: force (the paper) or displacement")
+    vft_translation: str = Field(description=f"what tau_vft copies: one of {', '.join(VFT_TRANSLATIONS)}")
     gains: GainsModel
     recording: str | None = Field(description="id of the run being recorded")
     e_abs_m: float = Field(description="|absolute position error|")
