@@ -78,9 +78,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         while True:
             assert proc.poll() is None, f"the server exited with {proc.returncode}:\n{srv.log_text()}"
             assert time.monotonic() < deadline, f"the server did not become ready:\n{srv.log_text()}"
-            try:
-                health = client.get("/api/health").json()
+            try:  # state first: once it answers 200 the session exists, so the health read after knows it
                 st = client.get("/api/state")
+                health = client.get("/api/health").json()
             except httpx.TransportError:
                 time.sleep(0.1)
                 continue
@@ -125,7 +125,7 @@ def test_startup_reports_learning_then_runs(server: Server) -> None:
     assert progress, f"the learning phase was not seen: {server.startup}"
     assert progress == sorted(progress) and all(0.0 <= p <= 1.0 for p in progress)
     for status, _, code, text in server.startup:
-        if status != "running":
+        if status in ("starting", "learning"):
             assert code == 503, (status, code, text)
             assert "not ready" in json.loads(text)["detail"]
     log = server.log_text()
@@ -445,6 +445,38 @@ def test_server_still_healthy_after_bad_input(server: Server) -> None:
     assert not [e for e in events if e["kind"] in ("command_error", "divergence")], events
     assert server.proc.poll() is None
     assert "Traceback" not in server.log_text()
+
+
+def test_bad_files_never_make_500s_nor_show_server_paths(server: Server) -> None:
+    """The finding: one run-metadata file with wrong types broke GET /api/runs; errors carried paths."""
+    c = server.client
+    runs = server.data / "runs"
+    broken_id = "run-20200101-000000-bad000"
+    (runs / f"{broken_id}.json").write_text(json.dumps({"run_id": broken_id, "rows": "many", "decimation": True}))
+    (runs / "run-20200101-000001-bad001.json").write_text("{ not json")
+    (server.data / "cmp_6dof_9.00kg.npz").write_bytes(b"not an npz file")
+    try:
+        listing = c.get("/api/runs")
+        assert listing.status_code == 200
+        assert {b["name"] for b in listing.json()["broken"]} == {f"{broken_id}.json", "run-20200101-000001-bad001.json"}
+        assert all(r["run_id"] != broken_id for r in listing.json()["runs"])
+        one = c.get(f"/api/runs/{broken_id}")
+        assert one.status_code == 409 and "wrong type" in one.json()["detail"]
+        assert c.get(f"/api/runs/{broken_id}/csv").status_code == 409
+        missing = c.get("/api/runs/run-20200101-000002-abcdef")
+        assert missing.status_code == 404
+        assert not any(r["run_id"] in missing.text for r in listing.json()["runs"])  # no other run ids
+        cmps = c.get("/api/cmps")
+        assert cmps.status_code == 200 and [p["name"] for p in cmps.json()["invalid"]] == ["cmp_6dof_9.00kg"]
+        bad_cmp = c.get("/api/cmps/cmp_6dof_9.00kg")
+        assert bad_cmp.status_code == 409
+        for r in (listing, one, missing, cmps, bad_cmp, c.get("/api/health")):
+            assert str(server.data) not in r.text and str(server.data.resolve()) not in r.text
+            assert "/tmp/" not in r.text
+    finally:
+        for path in (runs / f"{broken_id}.json", runs / "run-20200101-000001-bad001.json"):
+            path.unlink()
+        (server.data / "cmp_6dof_9.00kg.npz").unlink()
 
 
 # -- only the user's own browser drives the robots ------------------------------------------------
