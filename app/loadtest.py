@@ -285,6 +285,7 @@ async def _measure(port: int, clients: int, rate_hz: float, seconds: float, brow
         "scene_msgs_per_s_per_client": float(np.mean([c[0] for c in counts]) / seconds),
         "api_requests": len(latencies),
         "api_errors": len(errors),
+        "api_error_examples": sorted(set(errors))[:3],
         "api_p50_ms": float(np.percentile(lat, 50)) if len(lat) else None,
         "api_p99_ms": float(np.percentile(lat, 99)) if len(lat) else None,
     }

@@ -57,6 +57,10 @@ HUNG_S = 5.0
 MAX_RESTARTS = 3
 RESTART_WINDOW_S = 60.0
 PR_SET_PDEATHSIG = 1
+#: The loop process asks for this niceness (a higher priority than normal processes). Only granted
+#: with CAP_SYS_NICE (or a raised RLIMIT_NICE); otherwise it keeps the normal priority, and the web
+#: side still runs nicer than it (app.server.app.WEB_NICE).
+LOOP_NICE = -5
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +116,7 @@ def _serve_loop(
     from app.cmp import CMP
     from app.server.session import LiveSession
 
+    raise_priority()
     robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
     cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
     session = LiveSession(robot, cmp, RunStore(Path(runs_folder), limits), limits=limits)
@@ -150,6 +155,14 @@ def _serve_loop(
             n += 1
     finally:
         session.stop(reason)
+
+
+def raise_priority() -> None:
+    """Ask for LOOP_NICE for this thread and the threads it starts (the 1 kHz loop among them)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
+    except OSError as exc:  # not permitted: the normal priority
+        log.info("the loop process keeps the normal priority (%s)", exc.strerror)
 
 
 class _Stats:
