@@ -192,8 +192,11 @@ def start_recording(session: LiveSession, decimation: int) -> str:
     assert wait_for(lambda: session.result(seq) is not None, 2.0)
     result = session.result(seq)
     assert result is not None and result.ok, result
-    assert result.run_id is not None
-    return result.run_id
+    run_id = result.run_id
+    assert run_id is not None
+    if session.running:  # the snapshot (published every 16 ticks) shows it a moment after the answer
+        assert wait_for(lambda: session.snapshot().recording == run_id, 2.0)
+    return run_id
 
 
 def test_a_full_disk_ends_the_recording_with_truthful_metadata_and_the_loop_goes_on(

@@ -133,6 +133,8 @@ class SequencedSender:
     def send(self, command: Command) -> int:
         """Queue one command; returns its number. A full queue is an InputError (nothing is queued)."""
         with self._lock:
+            if self.target is None:
+                raise InputError("the control loop is not running; try again")
             try:
                 self.target.put_nowait((self._count + 1, command))
             except queue.Full:

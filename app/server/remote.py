@@ -276,6 +276,7 @@ class SessionProcess:
                 self._shutdown(proc, commands)
                 return
             self._restarting = True
+            self._sender.target = None  # nothing more for the dead child's queue (submit refuses meanwhile)
             self._after_death(proc, cause)
             if self._failed is not None:
                 return
@@ -345,9 +346,11 @@ class SessionProcess:
 
     # -- the LiveSession interface -----------------------------------------------------------------
     def submit(self, command: Command) -> int:
-        """Forward a command to the child; returns its sequence number (see LiveSession.submit)."""
-        if self._sender.target is None:
-            raise InputError("the control process is not running")
+        """Forward a command to the child; returns its sequence number (see LiveSession.submit).
+
+        Raises:
+            InputError: the queue is full, or there is no child (it is being restarted).
+        """
         return self._sender.send(command)
 
     def result(self, seq: int) -> CommandResult | None:

@@ -79,7 +79,7 @@ def submit_quietly(session: SessionAPI, command: Command) -> None:
     try:
         session.submit(command)
     except InputError as exc:
-        log.warning("command dropped: %s", exc)
+        log.debug("command dropped: %s", exc)  # at up to 40 Hz while a loop restarts: not a warning
 
 
 def _as_tuple(v: np.ndarray) -> tuple[float, float, float]:
