@@ -18,12 +18,15 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from serving import serve_command
 
 from app.cmp.store import cmp_filename
 from app.errors import DivergenceError, StorageError, UnknownNameError
 from app.loadtest import free_port
 from app.robot import Robot
+from app.server import STATIC_DIR
+from app.server.api import create_app
 from app.server.protocol import SetHandleForce, StartRecording, StopRecording
 from app.server.remote import HUNG_S, SessionProcess
 from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
@@ -421,6 +424,13 @@ def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess
         assert wait_for(lambda: remote.health().state == "stalled", 1.5), remote.health()
         health = remote.health()
         assert not health.ready and health.reason and "not ticked" in health.reason
+        state = ServerState(data_dir=remote.runs.folder.parent, runs=remote.runs, session=remote, status="running")
+        with TestClient(create_app(state, STATIC_DIR)) as api:  # what the API says meanwhile
+            answer = api.get("/api/health").json()
+            assert not answer["ready"] and answer["status"] == "stalled" and answer["last_tick_age_s"] > 0.5
+            refused = api.get("/api/state")
+            assert refused.status_code == 503 and "not ticked" in refused.json()["detail"]
+            assert api.post("/api/control", json={"action": "pause"}).status_code == 503
         assert wait_for(lambda: remote.restart_count == restarts + 1, HUNG_S + 5.0)
     finally:
         with contextlib.suppress(ProcessLookupError):
