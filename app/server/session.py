@@ -188,7 +188,7 @@ class LiveSession:
         runs: where recordings go.
         config, sensor, reference: controller options, sensor model and a prebuilt reference
             (built from the CMP when None).
-        limits: size, duration and free-space limits of a recording.
+        limits: size, duration and free-space limits of a recording (default: the store's).
     """
 
     def __init__(
@@ -204,7 +204,7 @@ class LiveSession:
         self.robot = robot
         self.cmp = cmp
         self.runs = runs
-        self.limits = limits or RunLimits()
+        self.limits = limits or runs.limits
         self.reference = reference or reference_from_cmp(robot, cmp)
         self.plant = Plant(robot, sensor)
         self.controller = Controller(robot, self.reference, config or ControllerConfig())
