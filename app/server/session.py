@@ -16,10 +16,12 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple, Protocol
 
+import mujoco
 import numpy as np
 
 from app.cmp import CMP
 from app.controller import (
+    VFT_TRANSLATIONS,
     Controller,
     ControllerConfig,
     Gains,
@@ -30,8 +32,9 @@ from app.controller import (
 )
 from app.errors import DivergenceError, InputError
 from app.experiment import PushProfile, reference_from_cmp
-from app.kinematics import absolute_position, absolute_rotation
+from app.kinematics import ArmKinematics, absolute_position, absolute_rotation, tcp_targets
 from app.robot import ARMS, Robot, check_arm
+from app.server.columns import DEFAULT_DECIMATION, GAIN_NAMES, RunLayout
 from app.server.runlog import RunRecorder, RunStore
 from app.sim import MAX_PUSH_N, Plant, SensorConfig
 
@@ -100,7 +103,7 @@ class PlayTrajectory:
 
 @dataclass(frozen=True)
 class StartRecording:
-    decimation: int = 1
+    decimation: int = DEFAULT_DECIMATION
     note: str = ""
 
 
@@ -213,19 +216,9 @@ class LoopStats:
         }
 
 
-LOG_COLUMNS_PER_JOINT = ("q", "q_d", "tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u", "tau_measured")
-
-
 def log_columns(robot: Robot) -> list[str]:
-    cols = ["t_s", "traj_t_s"]
-    for prefix in LOG_COLUMNS_PER_JOINT:
-        cols += [f"{prefix}[{name}]" for name in robot.joint_names]
-    for kind in ("applied_n", "estimated_n"):
-        cols += [f"{kind}[{arm}].{ax}" for arm in ARMS for ax in "xyz"]
-    cols += [f"e_abs.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
-    cols += [f"e_rel.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
-    cols += ["tau_rec_on", "tau_biman_on", "tau_vft_on"]
-    return cols
+    """The CSV header of this robot's run logs (the table is app.server.columns)."""
+    return RunLayout(robot.joint_names).names
 
 
 class LiveSession:
@@ -263,6 +256,9 @@ class LiveSession:
         self._tick = 0
         self._recorder: RunRecorder | None = None
         self._record_tick = 0
+        self._layout = RunLayout(robot.joint_names)
+        self._log_kin = ArmKinematics(robot)
+        self._episode = 0  # +1 at every reset
         self.stats = LoopStats()
         self.events: collections.deque[dict[str, Any]] = collections.deque(maxlen=200)
         n_hist = int(HISTORY_SECONDS * 1000 / HISTORY_EVERY_TICKS)
@@ -309,6 +305,7 @@ class LiveSession:
         self.tick()
         self._reset()
         self._tick = 0
+        self._episode = 0
         self.events.clear()
         with self._lock:
             for series in self._history.values():
@@ -438,8 +435,13 @@ class LiveSession:
                 self._recorder.stop()  # its writer finishes the file in the background
             self._recorder = RunRecorder(
                 self.runs,
-                log_columns(self.robot),
-                {"note": cmd.note, "load_kg": self.cmp.load_kg, "model_hash": self.robot.model_hash},
+                self._layout.names,
+                {
+                    "note": cmd.note,
+                    "load_kg": self.cmp.load_kg,
+                    "model_hash": self.robot.model_hash,
+                    "dt_s": self.plant.dt_s,
+                },
                 cmd.decimation,
             )
             self._record_tick = 0
@@ -450,6 +452,7 @@ class LiveSession:
             self._recorder = None
 
     def _reset(self) -> None:
+        self._episode += 1
         self._handles.clear()
         self._scripted = None
         self._safety_stop = False
@@ -487,27 +490,48 @@ class LiveSession:
         self._record_tick += 1
         if (self._record_tick - 1) % rec.decimation:
             return
-        sw = self.controller.config.switches
-        row = np.concatenate(
-            (
-                [self.plant.t_s, self._traj_t],
-                self._meas.q,
-                terms.q_d,
-                terms.tau_rec,
-                terms.tau_biman,
-                terms.tau_vft,
-                terms.tau_ff,
-                terms.tau_u,
-                self._meas.tau_measured,
-                self.plant.push_force_n("left"),
-                self.plant.push_force_n("right"),
-                terms.wrench_est[0, :3],
-                terms.wrench_est[1, :3],
-                terms.e_task,
-                [float(sw.tau_rec), float(sw.tau_biman), float(sw.tau_vft)],
-            )
-        )
-        rec.append(row)
+        config, meas = self.controller.config, self._meas
+        # the TCPs at the logged q (MuJoCo's site poses after mj_step still belong to the previous state)
+        states = self._log_kin.tcp_states(meas.q, check=False)
+        tcp = np.array([st.p for st in states])
+        tcp_quat = np.zeros((2, 4))
+        for i, st in enumerate(states):
+            mujoco.mju_mat2Quat(tcp_quat[i], st.R.ravel())
+        k = self.reference.row(self._traj_t)
+        tcp_d = np.array(tcp_targets(self.reference.target(k)))
+        dragged = {a for (_, a) in self._handles}
+        scripted = self._scripted
+        t_applied = self.plant.t_s - self.plant.dt_s  # this row's forces were set at the start of its step
+        acting = scripted is not None and scripted[0].magnitude_n(t_applied - scripted[1]) > 0.0
+        pushed = scripted[0].arm if scripted is not None and acting else None
+        values = {
+            "t_s": (self._record_tick - 1) * self.plant.dt_s,
+            "episode": self._episode,
+            "episode_t_s": self.plant.t_s,
+            "traj_t_s": self._traj_t,
+            "q": meas.q,
+            "qd": meas.qd,
+            "q_d": terms.q_d,
+            "qd_d": self.reference.qd_d[k],
+            "tau_measured": meas.tau_measured,
+            "tcp": tcp,
+            "tcp_quat": tcp_quat,
+            "tcp_d": tcp_d,
+            "hand_distance_m": np.linalg.norm(tcp[1] - tcp[0]),
+            "hand_distance_d_m": np.linalg.norm(tcp_d[1] - tcp_d[0]),
+            "applied_n": [self.plant.push_force_n(a) for a in ARMS],
+            "estimated_n": terms.wrench_est[:, :3],
+            "drag_on": [a in dragged for a in ARMS],
+            "push_on": [a == pushed for a in ARMS],
+            "e_abs": terms.e_task[0:6],
+            "e_rel": terms.e_task[6:12],
+            "switch": list(config.switches),
+            "vft_translation": VFT_TRANSLATIONS.index(config.vft_translation),
+            "safety_stop": self._safety_stop,
+            "playing": self._playing,
+            "gain": [getattr(config.gains, name) for name in GAIN_NAMES],
+        } | {name: getattr(terms, name) for name in ("tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u")}
+        rec.append(self._layout.row(values))
 
     def _publish(self, force: bool) -> None:
         if self._tick % HISTORY_EVERY_TICKS == 0 and self._last_terms is not None:
