@@ -21,10 +21,11 @@ import numpy as np
 import pinocchio as pin
 
 from app.errors import InputError, UnknownNameError
+from app.resources import resource_dir
 
 Arm = Literal["left", "right"]
 ARMS: tuple[Arm, Arm] = ("left", "right")
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = resource_dir("models")
 SCENE_PATH = MODELS_DIR / "scene.xml"
 JOINT_NAMES_7 = ("a1", "a2", "e1", "a3", "a4", "a5", "a6")
 LOCKED_JOINT = "e1"

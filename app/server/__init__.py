@@ -18,11 +18,12 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any, Protocol
 
 from app.errors import StorageError
+from app.resources import resource_dir
 
 if TYPE_CHECKING:
     from app.server.state import ServerState
 
-STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
+STATIC_DIR = resource_dir("static")
 #: The load [kg] of the CMP the live session runs (the paper's task).
 LOAD_KG = 2.5
 #: Seconds uvicorn waits for open connections at shutdown.
