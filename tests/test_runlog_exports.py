@@ -52,6 +52,8 @@ DECIMATION = 5
 DRAG_N = (0.0, 15.0, 0.0)
 PUSH_PEAK_N = 20.0
 #: The units a column may have (SI, "1" for flags, counts and ratios).
+#: The live session's events during the recorded run (filled by the fixture).
+LIVE_EVENTS: list[dict[str, Any]] = []
 KNOWN_UNITS = {"s", "1", "rad", "rad/s", "N m", "m", "N", "N/m", "N m/rad", "N s/m", "N m s/rad"}
 
 
@@ -86,6 +88,7 @@ def recorded(robot: Robot, short_cmp: Any, tmp_path_factory: pytest.TempPathFact
         assert time.monotonic() < deadline, "the run log was not completed"
         time.sleep(0.01)
     data = store.complete_csv_bytes(run_id)
+    LIVE_EVENTS.extend(session.events)
     return RunTable.from_csv(data, store.meta(run_id)), data
 
 
@@ -198,6 +201,17 @@ def test_events_read_from_the_columns(recorded: tuple[RunTable, bytes]) -> None:
     ]
     assert [m for m in messages if m in expected] == expected
     assert [k for k, _ in messages].count("reset") == 1
+
+
+def test_the_live_session_reports_the_same_events(recorded: tuple[RunTable, bytes]) -> None:
+    live = [(e["kind"], e["message"]) for e in LIVE_EVENTS]
+    assert ("switch", "tau_biman on (variant biman)") in live
+    assert ("drag", "drag on the left arm") in live
+    assert ("drag", f"drag on the left arm ended (peak {np.linalg.norm(DRAG_N):.1f} N)") in live
+    assert ("gains", "K_rel_pos_n_per_m 2000 -> 1000") in live
+    assert ("translation", "tau_vft translates force -> displacement") in live
+    assert ("push", "scripted push on the right arm: 20 N peak along (0, 1, 0), in 0.05 s, for 0.3 s") in live
+    assert [k for k, _ in live].count("reset") == 1
 
 
 def test_a_file_that_is_not_a_run_log_is_refused() -> None:

@@ -21,8 +21,9 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from app.controller import VFT_TRANSLATIONS, Gains, Switches
+from app.controller import VFT_TRANSLATIONS, Gains
 from app.robot import ARMS
+from app.server.events import SWITCH_NAMES
 
 #: Record every n-th control tick unless told otherwise (every UI and the API use this one default).
 DEFAULT_DECIMATION = 10
@@ -135,7 +136,6 @@ def gain_unit(field_name: str) -> str:
 
 
 GAIN_NAMES: tuple[str, ...] = tuple(f.name for f in fields(Gains))
-SWITCH_NAMES: tuple[str, ...] = Switches._fields
 
 
 def expand(group: Group, joint_names: Sequence[str]) -> list[Column]:

@@ -36,10 +36,18 @@ from typing import IO, TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from app import __version__
-from app.controller import VARIANTS, VFT_TRANSLATIONS
+from app.controller import VFT_TRANSLATIONS
 from app.errors import InputError
 from app.robot import ARMS
 from app.server.columns import AXES, GAIN_NAMES, QUATERNION, SWITCH_NAMES, parse_name
+from app.server.events import (
+    drag_message,
+    gain_message,
+    push_flag_message,
+    switch_message,
+    translation_message,
+    variant_name,
+)
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -171,20 +179,17 @@ def run_events(table: RunTable) -> list[RunEvent]:
     resets, safety stops and trajectory stops, each read from the change of its column."""
     events: list[RunEvent] = []
     for arm in ARMS:
-        events += _flag_events(
-            table, f"drag_on[{arm}]", "drag", f"drag on the {arm} arm", f"drag on the {arm} arm ended"
-        )
-        events += _flag_events(
-            table, f"push_on[{arm}]", "push", f"scripted push on the {arm} arm", f"scripted push on the {arm} arm ended"
-        )
+        events += _flag_events(table, f"drag_on[{arm}]", "drag", drag_message(arm, True), drag_message(arm, False))
+        on, off = push_flag_message(arm, True), push_flag_message(arm, False)
+        events += _flag_events(table, f"push_on[{arm}]", "push", on, off)
     for name in SWITCH_NAMES:
         for t, _, after in _changes(table, f"{name}_on"):
-            events.append(RunEvent(t, "switch", f"{name} {'on' if after > 0.5 else 'off'}"))
+            events.append(RunEvent(t, "switch", switch_message(name, after > 0.5)))
     for t, before, after in _changes(table, "vft_translation"):
-        events.append(RunEvent(t, "translation", f"tau_vft translates {_translation(before)} -> {_translation(after)}"))
+        events.append(RunEvent(t, "translation", translation_message(_translation(before), _translation(after))))
     for name in GAIN_NAMES:
         for t, before, after in _changes(table, name):
-            events.append(RunEvent(t, "gains", f"{name} {before:g} -> {after:g}"))
+            events.append(RunEvent(t, "gains", gain_message(name, before, after)))
     for t, _, after in _changes(table, "episode"):
         events.append(RunEvent(t, "reset", f"reset: episode {after:g} starts", LOG_WARNING))
     events += _flag_events(table, "safety_stop", "safety_stop", "safety stop", "safety stop released", LOG_WARNING)
@@ -196,14 +201,6 @@ def run_events(table: RunTable) -> list[RunEvent]:
 def _translation(code: float) -> str:
     i = round(code)
     return VFT_TRANSLATIONS[i] if 0 <= i < len(VFT_TRANSLATIONS) else f"code {code:g}"
-
-
-def variant_name(switches: Sequence[bool]) -> str | None:
-    """The paper's variant these switches form, if any."""
-    for name, sw in VARIANTS.items():
-        if tuple(sw) == tuple(bool(s) for s in switches):
-            return name
-    return None
 
 
 # -- MCAP ------------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from app.errors import DivergenceError, InputError
 from app.experiment import PushProfile, reference_from_cmp
 from app.kinematics import ArmKinematics, absolute_position, absolute_rotation, tcp_targets
 from app.robot import ARMS, Robot, check_arm
+from app.server import events as event_text
 from app.server.columns import DEFAULT_DECIMATION, GAIN_NAMES, RunLayout
 from app.server.runlog import RunRecorder, RunStore
 from app.sim import MAX_PUSH_N, Plant, SensorConfig
@@ -247,6 +248,7 @@ class LiveSession:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._handles: dict[tuple[str, str], np.ndarray] = {}
+        self._drag_peak_n: dict[tuple[str, str], float] = {}  # the largest force of each drag in progress
         self._forces_on = False
         self._scripted: tuple[PushProfile, float] | None = None  # (profile, start in sim time)
         self._paused = False
@@ -405,24 +407,37 @@ class LiveSession:
             self._applied += 1
 
     def _apply(self, cmd: Command) -> None:
+        before = self.controller.config
         if isinstance(cmd, SetSwitches):
-            self.controller.set_config(replace(self.controller.config, switches=cmd.switches))
+            self.controller.set_config(replace(before, switches=cmd.switches))
+            if cmd.switches != before.switches:
+                self.event("switch", event_text.switches_message(before.switches, cmd.switches))
         elif isinstance(cmd, SetGains):
-            self.controller.set_config(replace(self.controller.config, gains=cmd.gains))
+            self.controller.set_config(replace(before, gains=cmd.gains))
+            if cmd.gains != before.gains:
+                self.event("gains", event_text.gains_message(before.gains, cmd.gains))
         elif isinstance(cmd, SetTranslation):
-            config = replace(self.controller.config, vft_translation=cmd.vft_translation)
-            self.controller.set_config(config)  # ControllerConfig refuses an unknown name
+            self.controller.set_config(replace(before, vft_translation=cmd.vft_translation))  # refuses unknown names
+            if cmd.vft_translation != before.vft_translation:
+                self.event("translation", event_text.translation_message(before.vft_translation, cmd.vft_translation))
         elif isinstance(cmd, SetHandleForce):
             arm = check_arm(cmd.arm)
             if cmd.force_n is None:
-                self._handles.pop((cmd.client, arm), None)
+                self._end_drag((cmd.client, arm))
             else:
-                self._handles[(cmd.client, arm)] = clamp_force(np.array(cmd.force_n), MAX_HANDLE_FORCE_N)
+                force = clamp_force(np.array(cmd.force_n), MAX_HANDLE_FORCE_N)
+                key: tuple[str, str] = (cmd.client, arm)
+                if key not in self._handles:
+                    self.event("drag", event_text.drag_message(arm, True))
+                self._handles[key] = force
+                self._drag_peak_n[key] = max(self._drag_peak_n.get(key, 0.0), float(np.linalg.norm(force)))
         elif isinstance(cmd, ReleaseClient):
             for key in [k for k in self._handles if k[0] == cmd.client]:
-                del self._handles[key]
+                self._end_drag(key)
         elif isinstance(cmd, ScriptedPush):
             self._scripted = (cmd.push, self.plant.t_s)
+            p = cmd.push
+            self.event("push", event_text.push_message(p.arm, p.unit(), p.peak_n, p.start_s, p.duration_s))
         elif isinstance(cmd, Pause):
             self._paused = cmd.paused
         elif isinstance(cmd, Reset):
@@ -451,9 +466,14 @@ class LiveSession:
             self.event("recording", f"stopped {self._recorder.run_id} with {rows} rows")
             self._recorder = None
 
+    def _end_drag(self, key: tuple[str, str]) -> None:
+        if self._handles.pop(key, None) is not None:
+            self.event("drag", event_text.drag_message(key[1], False, self._drag_peak_n.pop(key, None)))
+
     def _reset(self) -> None:
         self._episode += 1
         self._handles.clear()
+        self._drag_peak_n.clear()
         self._scripted = None
         self._safety_stop = False
         self._traj_t = 0.0
