@@ -36,6 +36,7 @@ from app.kinematics import ArmKinematics, absolute_position, absolute_rotation, 
 from app.robot import ARMS, Robot, check_arm
 from app.server import events as event_text
 from app.server.columns import DEFAULT_DECIMATION, GAIN_NAMES, RunLayout
+from app.server.hold import held_reference
 from app.server.runlog import RunRecorder, RunStore
 from app.sim import MAX_PUSH_N, Plant, SensorConfig
 
@@ -372,7 +373,7 @@ class LiveSession:
 
     def _step_once(self) -> None:
         robot, meas = self.robot, self._meas
-        terms = self.controller.step(self._traj_t, meas.q, meas.qd, meas.tau_measured)
+        terms = self.controller.step(self._traj_t if self._playing else 0.0, meas.q, meas.qd, meas.tau_measured)
         tau_u = terms.tau_u
         if self._safety_stop:
             tau_u = safety_torque(robot, self._pin_data, meas.q, meas.qd, terms.tau_rec)
@@ -445,6 +446,7 @@ class LiveSession:
             self.event("reset", "reset to the start of the task")
         elif isinstance(cmd, PlayTrajectory):
             self._playing = cmd.playing
+            self._hold_or_play()
         elif isinstance(cmd, StartRecording):
             if self._recorder is not None:
                 self._recorder.stop()  # its writer finishes the file in the background
@@ -479,6 +481,15 @@ class LiveSession:
         self._traj_t = 0.0
         self._meas = self.plant.reset(self.reference.q_d[0])
         self.controller.reset()
+        self._hold_or_play()
+
+    def _hold_or_play(self) -> None:
+        """Give the controller the task's reference, or, while the trajectory is stopped, the current
+        instant held at rest (app.server.hold: without it the instant's desired velocity leaves an error)."""
+        if self._playing:
+            self.controller.reference = self.reference
+        else:
+            self.controller.reference = held_reference(self.reference, self.reference.row(self._traj_t))
 
     def _apply_forces(self) -> None:
         t = self.plant.t_s
