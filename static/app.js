@@ -1,11 +1,18 @@
-// The landing page of the live demo: polls the API and wires the controls to it (no libraries).
+// The landing page of the live demo: polls the API, draws live plots (uPlot, served from /static/vendor)
+// and wires the controls to the API. Defaults (decimation, the paper's push) come from the server's
+// OpenAPI schema, so the page and the API cannot disagree.
 "use strict";
 
 (() => {
   const METRICS_MS = 250; // ~4 Hz
   const HEALTH_MS = 1000;
+  const HISTORY_MS = 500;
   const RUNS_MS = 15000; // the list is also refreshed whenever a recording starts or stops
   const SWITCHES = ["tau_rec", "tau_biman", "tau_vft"];
+  const PLOT_HEIGHT = 190;
+  const CMP_DT_S = 0.05;
+  const COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2"];
+  const ARM_COLOURS = { left: "#1f77b4", right: "#ff7f0e" };
 
   const $ = (id) => document.getElementById(id);
   const ui = {
@@ -17,6 +24,9 @@
     recording: null,
     switchPending: 0,
     lastEvent: 0,
+    plots: {},
+    cmpLoaded: false,
+    cmpTrajectory: null,
   };
 
   // -- API -------------------------------------------------------------------------------------
@@ -44,6 +54,39 @@
   }
 
   const fmt = (v, digits) => (typeof v === "number" && isFinite(v) ? v.toFixed(digits) : "–");
+  const sig = (v) => (typeof v === "number" && isFinite(v) ? v.toPrecision(2) : "–");
+
+  // -- defaults from the OpenAPI schema ----------------------------------------------------------
+  async function loadDefaults() {
+    let schema;
+    try {
+      schema = await api("GET", "/openapi.json");
+    } catch (_) {
+      return; // the form keeps its own values
+    }
+    const models = (schema.components && schema.components.schemas) || {};
+    const prop = (model, name) => {
+      const m = models[model];
+      return m && m.properties && m.properties[name] ? m.properties[name].default : undefined;
+    };
+    const decimation = prop("RecordingRequest", "decimation");
+    if (decimation !== undefined) $("record-form").elements.decimation.value = decimation;
+    const f = $("push-form").elements;
+    const push = {
+      arm: prop("PushRequest", "arm"),
+      direction: prop("PushRequest", "direction"),
+      peak_n: prop("PushRequest", "peak_n"),
+      start_s: prop("PushRequest", "start_s"),
+      duration_s: prop("PushRequest", "duration_s"),
+    };
+    if (push.arm) f.arm.value = push.arm;
+    if (Array.isArray(push.direction)) [f.dx.value, f.dy.value, f.dz.value] = push.direction;
+    ["peak_n", "start_s", "duration_s"].forEach((k) => { if (push[k] !== undefined) f[k].value = push[k]; });
+    const d = push.direction || [];
+    $("btn-paper-push").title =
+      `the push of the paper's experiments (the server's defaults): ${push.peak_n} N on the ${push.arm} TCP ` +
+      `along (${d.join(", ")}) for ${push.duration_s} s`;
+  }
 
   // -- health and learning -----------------------------------------------------------------------
   async function pollHealth() {
@@ -61,6 +104,7 @@
       if (!ui.ready) {
         ui.ready = true; // the controls are enabled once the first metrics have set them
         refreshRuns();
+        if (!ui.cmpLoaded) loadCmps();
       }
     } else if (h.status === "error") {
       setStatus("error", `error: ${h.error || "unknown"}`);
@@ -74,7 +118,14 @@
       ui.ready = false;
       setEnabled(false);
     }
-    showScene(h.viser_port);
+    showScene(sceneAddress(h));
+  }
+
+  // The scene's address: scene_url (the scene proxied on this origin) or, from older servers, its port.
+  function sceneAddress(h) {
+    if (h.scene_url) return new URL(h.scene_url, location.href).href;
+    if (h.viser_port) return `${location.protocol}//${location.hostname}:${h.viser_port}/`;
+    return null;
   }
 
   function setStatus(status, text) {
@@ -89,34 +140,32 @@
     });
   }
 
-  function showScene(port) {
+  function showScene(url) {
     const frame = $("scene-frame");
     const placeholder = $("scene-placeholder");
     if (new URLSearchParams(location.search).get("scene") === "0") {
       placeholder.textContent = "the 3D scene is not embedded (?scene=0)";
-      if (port) showSceneLink(port);
+      if (url) showSceneLink(url);
       return;
     }
-    if (!port) {
+    if (!url) {
       placeholder.textContent = "the 3D scene is not running (see the server's log)";
       return;
     }
     if (ui.sceneShown) return;
     ui.sceneShown = true;
     const iframe = document.createElement("iframe");
-    iframe.src = sceneUrl(port);
+    iframe.src = url;
     iframe.title = "3D scene (viser)";
     iframe.allow = "fullscreen";
     placeholder.remove();
     frame.appendChild(iframe);
-    showSceneLink(port);
+    showSceneLink(url);
   }
 
-  const sceneUrl = (port) => `${location.protocol}//${location.hostname}:${port}/`;
-
-  function showSceneLink(port) {
+  function showSceneLink(url) {
     const link = $("scene-link");
-    link.href = sceneUrl(port);
+    link.href = url;
     link.hidden = false;
   }
 
@@ -148,10 +197,12 @@
     if (ui.switchPending === 0) {
       SWITCHES.forEach((name) => { $(`sw-${name}`).checked = Boolean(m.switches[name]); });
     }
+    $("variant").textContent = m.variant ? `variant ${m.variant}` : "custom";
     ui.paused = m.paused;
     ui.playing = m.playing;
     $("btn-pause").textContent = m.paused ? "resume" : "pause";
     $("btn-play").textContent = m.playing ? "stop trajectory" : "play trajectory";
+    showHold(m);
     if (m.recording !== ui.recording) {
       ui.recording = m.recording;
       showRecording();
@@ -159,6 +210,17 @@
     }
     showEvents(m.events);
     if (!ui.enabled) setEnabled(true);
+  }
+
+  // While the trajectory is stopped, say what is held and why a small error can remain.
+  function showHold(m) {
+    const note = $("hold-note");
+    note.hidden = m.playing;
+    if (m.playing) return;
+    note.textContent =
+      `Trajectory stopped at task time ${fmt(m.traj_t_s, 2)} s: the arms hold that instant's q_d at rest ` +
+      `(zero desired velocity). The error left (now ${fmt(1e3 * m.e_abs_m, 2)} mm absolute) is the part of ` +
+      "τ_rec that accelerated the load when it was learned in motion: up to a few mm at the task's fastest instants.";
   }
 
   function showEvents(events) {
@@ -169,6 +231,7 @@
     if (list.firstElementChild && list.firstElementChild.classList.contains("muted")) list.innerHTML = "";
     fresh.forEach((e) => {
       const li = document.createElement("li");
+      li.dataset.kind = e.kind;
       const kind = document.createElement("span");
       kind.className = "kind";
       kind.textContent = e.kind;
@@ -176,7 +239,141 @@
       li.appendChild(document.createTextNode(`t=${fmt(e.sim_t_s, 1)} s · ${e.message}`));
       list.insertBefore(li, list.firstChild);
     });
-    while (list.children.length > 30) list.removeChild(list.lastChild);
+    while (list.children.length > 50) list.removeChild(list.lastChild);
+  }
+
+  // -- plots -----------------------------------------------------------------------------------
+  // A uPlot chart in el that follows el's width. series: [{label, stroke, dash}], x in seconds.
+  function makePlot(el, title, yLabel, series, xLabel) {
+    const opts = {
+      title,
+      width: Math.max(el.clientWidth, 200),
+      height: PLOT_HEIGHT,
+      scales: { x: { time: false } },
+      legend: { live: false },
+      cursor: { drag: { x: false, y: false } },
+      series: [{ label: xLabel }, ...series.map((s) => ({ width: 1.5, points: { show: false }, ...s }))],
+      axes: [{ label: xLabel, size: 40 }, { label: yLabel, size: 52 }],
+    };
+    const plot = new uPlot(opts, [[], ...series.map(() => [])], el);
+    new ResizeObserver(() => plot.setSize({ width: Math.max(el.clientWidth, 200), height: PLOT_HEIGHT })).observe(el);
+    return plot;
+  }
+
+  function buildLivePlots() {
+    const x = "time [s] (0 = now)";
+    ui.plots.errors = makePlot($("plot-errors"), "task errors", "error [mm]", [
+      { label: "|e_abs| [mm]", stroke: "#1f77b4" },
+      { label: "|e_rel| [mm]", stroke: "#d62728" },
+    ], x);
+    ["left", "right"].forEach((arm) => {
+      ui.plots[arm] = makePlot($(`plot-force-${arm}`), `force on the ${arm} arm`, "force [N]", [
+        { label: "applied [N]", stroke: ARM_COLOURS[arm] },
+        { label: "estimated [N]", stroke: "#2a9d8f", dash: [6, 4] },
+      ], x);
+    });
+  }
+
+  // Seconds before now of each sample; a reset (time going back) is bridged with the usual step.
+  function secondsAgo(t) {
+    const n = t.length;
+    if (!n) return [];
+    const steps = [];
+    for (let i = 1; i < n; i++) steps.push(t[i] - t[i - 1]);
+    const usual = steps.filter((s) => s > 0).sort((a, b) => a - b)[Math.floor(steps.length / 2)] || 0.02;
+    const x = new Array(n);
+    x[n - 1] = 0;
+    for (let i = n - 2; i >= 0; i--) x[i] = x[i + 1] - (steps[i] > 0 ? steps[i] : usual);
+    return x;
+  }
+
+  async function pollHistory() {
+    if (!ui.ready || !ui.plots.errors) return;
+    let h;
+    try {
+      h = await api("GET", "/api/history");
+    } catch (_) {
+      return;
+    }
+    const x = secondsAgo(h.t_s);
+    ui.plots.errors.setData([x, h.e_abs_m.map((v) => 1e3 * v), h.e_rel_m.map((v) => 1e3 * v)]);
+    h.arms.forEach((arm, i) => {
+      if (!ui.plots[arm]) return;
+      ui.plots[arm].setData([x, h.applied_n.map((r) => r[i]), h.estimated_n.map((r) => r[i])]);
+    });
+  }
+
+  // -- CMP view --------------------------------------------------------------------------------
+  async function loadCmps() {
+    let r;
+    try {
+      r = await api("GET", "/api/cmps");
+    } catch (err) {
+      $("cmp-info").textContent = `CMPs: ${err.message}`;
+      return;
+    }
+    ui.cmpLoaded = true;
+    const select = $("cmp-name");
+    select.innerHTML = "";
+    r.cmps.forEach((c) => {
+      const opt = document.createElement("option");
+      opt.value = c.name;
+      opt.textContent = `${c.name}${c.active ? " (running)" : ""}`;
+      if (c.active) opt.selected = true;
+      select.appendChild(opt);
+    });
+    if (!r.cmps.length) {
+      $("cmp-info").textContent = "no stored CMP yet";
+      return;
+    }
+    await showCmp();
+  }
+
+  async function showCmp() {
+    const name = $("cmp-name").value;
+    if (!name) return;
+    let tr, detail;
+    try {
+      [tr, detail] = await Promise.all([
+        api("GET", `/api/cmps/${encodeURIComponent(name)}/trajectory?dt_s=${CMP_DT_S}`),
+        api("GET", `/api/cmps/${encodeURIComponent(name)}`),
+      ]);
+    } catch (err) {
+      $("cmp-info").textContent = `CMP ${name}: ${err.message}`;
+      return;
+    }
+    ui.cmpTrajectory = tr;
+    const link = $("cmp-download");
+    link.href = `/api/cmps/${encodeURIComponent(name)}/npz`;
+    link.setAttribute("download", `${name}.npz`);
+    link.textContent = "download .npz";
+    link.hidden = false;
+    const i = detail.info;
+    $("cmp-info").textContent =
+      `load ${fmt(i.load_kg, 2)} kg · ${fmt(i.duration_s, 1)} s · ${i.n_joints} joints · ` +
+      `${i.n_kernels_q} DMP and ${i.n_kernels_tau} torque kernels per joint · fit RMS ≤ ` +
+      `${sig(i.fit_rms_max_q_rad)} rad, ${sig(i.fit_rms_max_tau_nm)} N m · created ${i.created_utc}`;
+    drawCmp();
+  }
+
+  function drawCmp() {
+    const tr = ui.cmpTrajectory;
+    if (!tr) return;
+    const arm = $("cmp-arm").value;
+    const joints = tr.joint_names.map((j, k) => [j, k]).filter(([j]) => j.startsWith(`${arm}/`));
+    const series = joints.map(([j], n) => ({ label: j.split("/")[1], stroke: COLOURS[n % COLOURS.length] }));
+    ["q", "tau"].forEach((kind) => {
+      const el = $(`plot-cmp-${kind}`);
+      const old = ui.plots[`cmp-${kind}`];
+      if (old) old.destroy();
+      el.innerHTML = "";
+      const title = kind === "q" ? `q_d(t), ${arm} arm` : `τ_rec(t), ${arm} arm`;
+      const unit = kind === "q" ? "q_d [rad]" : "τ_rec [N m]";
+      const plot = makePlot(el, title, unit, series, "task time [s]");
+      const rows = kind === "q" ? tr.q_d : tr.tau_f;
+      plot.setData([tr.t_s, ...joints.map(([, k]) => rows.map((r) => r[k]))]);
+      ui.plots[`cmp-${kind}`] = plot;
+    });
   }
 
   // -- controls --------------------------------------------------------------------------------
@@ -216,25 +413,29 @@
     }
   }
 
+  async function sendPush(body) {
+    try {
+      const r = await api("POST", "/api/push", body);
+      say(`push on the ${r.arm} arm: ${fmt(r.peak_n, 1)} N over ${fmt(r.duration_s, 2)} s`, "ok");
+    } catch (err) {
+      say(`push refused: ${err.message}`, "error");
+    }
+  }
+
   function wirePush() {
-    $("push-form").addEventListener("submit", async (ev) => {
+    $("push-form").addEventListener("submit", (ev) => {
       ev.preventDefault();
       const f = ev.target.elements;
       const num = (el) => Number(el.value);
-      const body = {
+      sendPush({
         arm: f.arm.value,
         direction: [num(f.dx), num(f.dy), num(f.dz)],
         peak_n: num(f.peak_n),
         start_s: num(f.start_s),
         duration_s: num(f.duration_s),
-      };
-      try {
-        const r = await api("POST", "/api/push", body);
-        say(`push on the ${r.arm} arm: ${fmt(r.peak_n, 1)} N over ${fmt(r.duration_s, 2)} s`, "ok");
-      } catch (err) {
-        say(`push refused: ${err.message}`, "error");
-      }
+      });
     });
+    $("btn-paper-push").addEventListener("click", () => sendPush({})); // the server's defaults
   }
 
   function wireRecording() {
@@ -243,14 +444,13 @@
       const f = ev.target.elements;
       try {
         if (ui.recording) {
-          const r = await api("POST", "/api/runs/stop");
+          const r = await api("POST", "/api/runs/stop", { run_id: ui.recording });
           say(r.run_id ? `stopped ${r.run_id} (${r.meta ? r.meta.rows : "?"} rows)` : "nothing was recording", "ok");
           ui.recording = null;
         } else {
-          const r = await api("POST", "/api/runs/start", {
-            decimation: Math.round(Number(f.decimation.value)),
-            note: f.note.value,
-          });
+          const body = { note: f.note.value };
+          if (f.decimation.value !== "") body.decimation = Math.round(Number(f.decimation.value));
+          const r = await api("POST", "/api/runs/start", body);
           ui.recording = r.run_id;
           say(`recording ${r.run_id}`, "ok");
         }
@@ -266,6 +466,16 @@
     const btn = $("btn-record");
     btn.textContent = ui.recording ? "stop recording" : "start recording";
     btn.classList.toggle("recording", Boolean(ui.recording));
+  }
+
+  // The downloads of a run: the CSV, the MCAP file (Foxglove) and a figure.
+  function runFiles(run) {
+    const base = `/api/runs/${encodeURIComponent(run.run_id)}`;
+    return [
+      ["CSV", run.csv_url || `${base}/csv`, `${run.run_id}.csv`, "the log: one line per recorded tick"],
+      ["MCAP", run.mcap_url || `${base}/mcap`, `${run.run_id}.mcap`, "for Foxglove: joint states, TCP frames, forces"],
+      ["figure", run.figure_url || `${base}/figure.png`, `${run.run_id}.png`, "errors, forces and torque terms over time"],
+    ];
   }
 
   async function refreshRuns() {
@@ -289,7 +499,8 @@
     }
     r.runs.forEach((run) => {
       const tr = document.createElement("tr");
-      if (run.run_id === r.recording) tr.className = "live";
+      const live = run.run_id === r.recording;
+      if (live) tr.className = "live";
       const cells = [
         run.run_id,
         (run.started_utc || "").replace("T", " ").replace("+00:00", ""),
@@ -297,18 +508,22 @@
         run.decimation ?? "",
         run.note || "",
       ];
-      cells.forEach((text, i) => {
+      cells.forEach((text) => {
         const td = document.createElement("td");
         td.textContent = String(text);
-        if (i === 4) { td.className = "note"; td.title = String(text); }
+        td.title = String(text);
         tr.appendChild(td);
       });
       const td = document.createElement("td");
-      const a = document.createElement("a");
-      a.href = run.csv_url;
-      a.textContent = "CSV";
-      a.setAttribute("download", `${run.run_id}.csv`);
-      td.appendChild(a);
+      td.className = "files";
+      runFiles(run).forEach(([label, href, file, title]) => {
+        const a = document.createElement("a");
+        a.href = href;
+        a.textContent = label;
+        a.title = live ? `${title} (so far: the run is being recorded)` : title;
+        a.setAttribute("download", file);
+        td.appendChild(a);
+      });
       tr.appendChild(td);
       body.appendChild(tr);
     });
@@ -320,7 +535,16 @@
     wireButtons();
     wirePush();
     wireRecording();
+    $("cmp-name").addEventListener("change", showCmp);
+    $("cmp-arm").addEventListener("change", drawCmp);
+    if (typeof uPlot === "function") {
+      buildLivePlots();
+    } else {
+      $("plots-note").textContent = "the plotting library did not load (/static/vendor/uplot)";
+    }
+    loadDefaults();
     poll();
+    every(HISTORY_MS, pollHistory);
     every(RUNS_MS, async () => { if (ui.ready) await refreshRuns(); });
   }
 

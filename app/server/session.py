@@ -666,5 +666,6 @@ def metrics_of(s: Snapshot, loop: dict[str, float]) -> dict[str, Any]:
         "paused": s.paused,
         "playing": s.playing,
         "recording": s.recording,
+        "variant": event_text.variant_name(s.switches),
         "loop": loop,
     }
