@@ -11,8 +11,9 @@ import pytest
 from app.controller import Reference
 from app.robot import Robot
 from app.server.hold import held_reference
+from app.server.protocol import PlayTrajectory
 from app.server.runlog import RunStore
-from app.server.session import LiveSession, PlayTrajectory
+from app.server.session import LiveSession
 
 
 def test_held_reference_keeps_the_instant_at_rest(short_reference: Reference) -> None:

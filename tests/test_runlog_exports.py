@@ -33,9 +33,8 @@ from app.server.export import (
     run_events,
     run_figure,
 )
-from app.server.runlog import RunStore
-from app.server.session import (
-    LiveSession,
+from app.server.protocol import (
+    Event,
     Pause,
     PlayTrajectory,
     Reset,
@@ -47,13 +46,15 @@ from app.server.session import (
     StartRecording,
     StopRecording,
 )
+from app.server.runlog import RunStore
+from app.server.session import LiveSession
 
 DECIMATION = 5
 DRAG_N = (0.0, 15.0, 0.0)
 PUSH_PEAK_N = 20.0
 #: The units a column may have (SI, "1" for flags, counts and ratios).
 #: The live session's events during the recorded run (filled by the fixture).
-LIVE_EVENTS: list[dict[str, Any]] = []
+LIVE_EVENTS: list[Event] = []
 KNOWN_UNITS = {"s", "1", "rad", "rad/s", "N m", "m", "N", "N/m", "N m/rad", "N s/m", "N m s/rad"}
 
 
@@ -82,13 +83,13 @@ def recorded(robot: Robot, short_cmp: Any, tmp_path_factory: pytest.TempPathFact
     run(Reset(), ticks=250)
     run_id = session.snapshot().recording
     assert run_id is not None
-    run(StopRecording(), ticks=1)
+    run(StopRecording(run_id), ticks=1)
     deadline = time.monotonic() + 10.0
     while not store.meta(run_id).get("stopped_utc"):
         assert time.monotonic() < deadline, "the run log was not completed"
         time.sleep(0.01)
     data = store.complete_csv_bytes(run_id)
-    LIVE_EVENTS.extend(session.events)
+    LIVE_EVENTS.extend(session.events.after(0))
     return RunTable.from_csv(data, store.meta(run_id)), data
 
 
@@ -204,7 +205,7 @@ def test_events_read_from_the_columns(recorded: tuple[RunTable, bytes]) -> None:
 
 
 def test_the_live_session_reports_the_same_events(recorded: tuple[RunTable, bytes]) -> None:
-    live = [(e["kind"], e["message"]) for e in LIVE_EVENTS]
+    live = [(e.kind, e.message) for e in LIVE_EVENTS]
     assert ("switch", "tau_biman on (variant biman)") in live
     assert ("drag", "drag on the left arm") in live
     assert ("drag", f"drag on the left arm ended (peak {np.linalg.norm(DRAG_N):.1f} N)") in live
