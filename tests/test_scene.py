@@ -28,7 +28,8 @@ from app.server.runlog import RunStore
 from app.server.scene import SceneServer
 from app.server.scene.gui import USER_EDIT_HOLD_S
 from app.server.scene.handles import HANDLE_STIFFNESS_N_PER_M, client_name, handle_spring_force
-from app.server.scene.meshes import force_arrow_points
+from app.server.scene.meshes import FORCE_ARROW_M_PER_N, force_arrow_points, hand_line_rgb
+from app.server.scene.server import framing_camera
 from app.server.session import MAX_HANDLE_FORCE_N, SNAPSHOT_EVERY_TICKS, LiveSession
 from app.server.state import ServerState
 
@@ -99,16 +100,42 @@ def test_handle_spring_force_is_k_times_offset() -> None:
         handle_spring_force(np.zeros(2), np.zeros(3), 1.0)
 
 
-def test_force_arrows_are_scaled_and_the_offset_one_is_beside_it() -> None:
+def test_force_arrows_push_into_the_tcp_scaled_and_the_offset_one_is_beside_it() -> None:
     tcp, f = np.array([0.5, -0.2, 0.35]), np.array([30.0, 0.0, 40.0])
     pts = force_arrow_points(tcp, f, 0.01)
     assert pts.shape == (1, 2, 3)
-    np.testing.assert_allclose(pts[0, 0], tcp, atol=1e-6)
+    np.testing.assert_allclose(pts[0, 1], tcp, atol=1e-6)  # the head at the TCP: the handle is on the other side
     np.testing.assert_allclose(pts[0, 1] - pts[0, 0], [0.3, 0.0, 0.4], atol=1e-6)  # 0.01 m/N
+    assert np.linalg.norm(force_arrow_points(tcp, np.array([0.0, 20.0, 0.0]))[0, 1] - tcp) < 1e-6
+    assert 0.25 <= 20.0 * FORCE_ARROW_M_PER_N <= 0.4  # 20 N: longer than the 0.25 m drag handle
     side = force_arrow_points(tcp, f, 0.01, side_offset_m=0.03)
-    shift = side[0, 0] - tcp
+    shift = side[0, 1] - tcp
     assert abs(np.linalg.norm(shift) - 0.03) < 1e-6 and abs(shift @ f) < 1e-5
     np.testing.assert_allclose(side[0, 1] - side[0, 0], pts[0, 1] - pts[0, 0], atol=1e-6)
+
+
+def test_hand_line_goes_from_green_to_red_with_the_relative_error() -> None:
+    green, amber, red = hand_line_rgb(0.0), hand_line_rgb(0.005), hand_line_rgb(0.01)
+    assert green[1] > green[0] and red[0] > red[1] and amber[0] > 150 and amber[1] > 100
+    assert hand_line_rgb(0.5) == red and hand_line_rgb(float("nan")) == red
+    greens = [hand_line_rgb(e)[1] for e in np.linspace(0.0, 0.01, 11)]
+    assert greens == sorted(greens, reverse=True)  # less green as the error grows
+
+
+def test_initial_camera_frames_both_arms(session: LiveSession) -> None:
+    """Every body and both TCPs are inside the camera's cone; the left arm is on the left of the screen."""
+    snap = session.snapshot()
+    points = np.vstack([snap.body_pos[1:], snap.tcp_m])
+    position, look_at = framing_camera(points)
+    forward = (look_at - position) / np.linalg.norm(look_at - position)
+    half_fov = np.deg2rad(75.0) / 2
+    for p in points:
+        v = p - position
+        assert np.arccos(v @ forward / np.linalg.norm(v)) < 0.9 * half_fov
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    assert (snap.tcp_m[0] - position) @ right < 0 < (snap.tcp_m[1] - position) @ right  # left on the left
+    depths = [(snap.tcp_m[i] - position) @ forward for i in range(2)]
+    assert abs(depths[0] - depths[1]) < 0.25 * min(depths)  # both arms at about the same distance
 
 
 # -- the drag path (callbacks invoked as viser's would, no server needed) --------------------------

@@ -200,6 +200,7 @@ class Snapshot(NamedTuple):
     task_duration_s: float = 0.0
     commands_applied: int = 0
     history_joint: int = 0
+    tcp_d_m: np.ndarray | None = None  # (2, 3) the desired TCPs (the task target at traj_t_s)
 
 
 #: Keys of a loop timing summary (LoopStats.summary), in the order the API lists them.

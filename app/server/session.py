@@ -662,6 +662,7 @@ class LiveSession:
             task_duration_s=self.reference.duration_s,
             commands_applied=self._applied,
             history_joint=self._history_joint,
+            tcp_d_m=np.array(tcp_targets(self.reference.target(k))),
         )
 
     def metrics(self) -> dict[str, Any]:

@@ -1,4 +1,5 @@
-"""The scene's shared control panel: switches, translation, gains, run buttons, plots and metrics.
+"""The scene's shared control panel: switches (with the paper's variant and what each term does),
+translation, gains, run buttons, a scripted push and the paper's push, downloads, plots and metrics.
 
 Built once when the session appears. Callbacks send commands; ``sync`` shows the session's values
 (changed from the API or another tab) a few times per second, without sending anything back. A value
@@ -22,11 +23,16 @@ import viser
 from viser import uplot
 
 from app.controller import GAIN_BOUNDS, Gains, Switches, VftTranslation
-from app.errors import InputError
+from app.errors import BimanualCmpError, InputError
+from app.experiment import PushProfile
+from app.robot import ARMS
+from app.server.events import variant_name
+from app.server.export import RunTable, figure_png, mcap_bytes
 from app.server.protocol import (
     Pause,
     PlayTrajectory,
     Reset,
+    ScriptedPush,
     SetGains,
     SetHistoryJoint,
     SetSwitches,
@@ -38,6 +44,7 @@ from app.server.protocol import (
 from app.server.scene.handles import submit_quietly
 from app.server.session import SessionAPI
 from app.server.state import ServerState
+from app.sim import MAX_PUSH_N
 
 if TYPE_CHECKING:
     from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1.1
@@ -58,6 +65,21 @@ GAIN_SLIDERS: dict[str, tuple[str, float]] = {
     "K_rel_rot_nm_per_rad": ("K_rel rotation [Nm/rad]", 0.5),
 }
 PLOT_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c")
+#: One line per feed-forward term: what it does (shown beside the switches and as their hints).
+TERM_HELP = {
+    "tau_rec": "the CMP's learned task torque at the current phase: carries the load",
+    "tau_biman": "stiff spring on the hands' distance, soft on their mean pose: keeps the grip",
+    "tau_vft": "the force felt on one arm is applied to the other too: both yield together",
+}
+#: The paper's perturbation (app.experiment.PushProfile's defaults: 20 N on the left TCP along +y), at once.
+PAPER_PUSH = replace(PushProfile(), start_s=0.0)
+#: Why "stop trajectory" can leave a small error (app.server.hold).
+HOLD_HINT = (
+    "Holds the current instant of the task at rest (zero desired velocity). Up to a few mm of error can "
+    "remain: the learned tau_rec of that instant also accelerated the load when it was recorded in motion."
+)
+#: The downloads of a run offered in the panel: label -> (file suffix, media of app.server.export or CSV).
+DOWNLOADS = ("CSV", "MCAP", "Figure")
 
 
 def assign(handle: Any, value: Any) -> None:
@@ -87,6 +109,16 @@ class SceneGui:
     gui_plot_forces: viser.GuiUplotHandle
     gui_plot_terms: viser.GuiUplotHandle
     gui_metrics: viser.GuiMarkdownHandle
+    gui_variant: viser.GuiMarkdownHandle
+    gui_push_arm: viser.GuiDropdownHandle[str]
+    gui_push_direction: viser.GuiVector3Handle
+    gui_push_peak: viser.GuiNumberHandle[float]
+    gui_push_duration: viser.GuiNumberHandle[float]
+    gui_push: viser.GuiButtonHandle
+    gui_paper_push: viser.GuiButtonHandle
+    gui_push_status: viser.GuiMarkdownHandle
+    gui_downloads: viser.GuiMarkdownHandle
+    gui_download_buttons: viser.GuiButtonGroupHandle
 
     def __init__(self, state: ServerState, on_show_frames: Callable[[bool], None]) -> None:
         self._state = state
@@ -108,8 +140,9 @@ class SceneGui:
     def build(self, gui: viser.GuiApi, session: SessionAPI) -> None:
         snap = session.snapshot()
         with gui.add_folder("Feed-forward terms", order=10):
+            self.gui_variant = gui.add_markdown(variant_text(snap.switches))
             for name in SWITCH_NAMES:
-                box = gui.add_checkbox(name, bool(getattr(snap.switches, name)))
+                box = gui.add_checkbox(name, bool(getattr(snap.switches, name)), hint=TERM_HELP[name])
                 box.on_update(self._switch_callback(name))
                 self.gui_switches[name] = box
             self.gui_translation = gui.add_dropdown("tau_vft copies", TRANSLATIONS, initial_value=snap.vft_translation)
@@ -131,10 +164,29 @@ class SceneGui:
             self.gui_pause.on_click(lambda _: self.on_pause_clicked())
             self.gui_reset = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.gui_reset.on_click(lambda _: self.on_reset_clicked())
-            self.gui_trajectory = gui.add_button("Stop trajectory")
+            self.gui_trajectory = gui.add_button("Stop trajectory", hint=HOLD_HINT)
             self.gui_trajectory.on_click(lambda _: self.on_trajectory_clicked())
             self.gui_recording = gui.add_button("Start recording", icon=viser.Icon.PLAYER_RECORD)
             self.gui_recording.on_click(lambda _: self.on_recording_clicked())
+        with gui.add_folder("Scripted push", order=35):
+            p = PAPER_PUSH
+            self.gui_push_arm = gui.add_dropdown("Arm", ARMS, initial_value=p.arm)
+            self.gui_push_direction = gui.add_vector3("Direction", p.direction, step=0.1, hint="world, normalised")
+            self.gui_push_peak = gui.add_number("Peak [N]", p.peak_n, min=0.0, max=MAX_PUSH_N, step=1.0)
+            self.gui_push_duration = gui.add_number("Duration [s]", p.duration_s, min=0.01, max=600.0, step=0.5)
+            self.gui_push = gui.add_button("Push", icon=viser.Icon.HAND_FINGER)
+            self.gui_push.on_click(self._on_push_event)
+            d = ", ".join(f"{v:g}" for v in p.direction)
+            self.gui_paper_push = gui.add_button(
+                "Replay the paper's push",
+                hint=f"{p.peak_n:g} N on the {p.arm} TCP along ({d}), a sin² bump over {p.duration_s:g} s",
+            )
+            self.gui_paper_push.on_click(self._on_paper_push_event)
+            self.gui_push_status = gui.add_markdown("")
+        with gui.add_folder("Downloads", order=38):
+            self.gui_downloads = gui.add_markdown("no run recorded yet")
+            self.gui_download_buttons = gui.add_button_group("Last run", DOWNLOADS)
+            self.gui_download_buttons.on_click(self._on_download)
         with gui.add_folder("Interaction", order=40):
             self.gui_show_frames = gui.add_checkbox(
                 "Show absolute frames", False, hint="yellow: actual, green: desired"
@@ -262,6 +314,72 @@ class SceneGui:
         submit_quietly(session, SetHistoryJoint(joint))
         return joint
 
+    def _on_push_event(self, _: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        self.on_push_clicked()
+
+    def _on_paper_push_event(self, _: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        self.send_push(PAPER_PUSH)
+
+    def on_push_clicked(self) -> PushProfile | None:
+        """The push button: the push set in the panel (refused values are reported there)."""
+        try:
+            push = PushProfile(
+                str(self.gui_push_arm.value),
+                tuple(float(v) for v in self.gui_push_direction.value),  # type: ignore[arg-type]
+                float(self.gui_push_peak.value),
+                0.0,
+                float(self.gui_push_duration.value),
+            )
+        except (InputError, TypeError, ValueError) as exc:
+            self.gui_push_status.content = f"push refused: {exc}"
+            return None
+        return self.send_push(push)
+
+    def send_push(self, push: PushProfile) -> PushProfile | None:
+        """Send a scripted push starting now; returns it (None without a session)."""
+        session = self._state.session
+        if session is None:
+            return None
+        submit_quietly(session, ScriptedPush(push))
+        self.gui_push_status.content = f"pushing the {push.arm} arm: {push.peak_n:g} N peak over {push.duration_s:g} s"
+        return push
+
+    def last_run_id(self) -> str | None:
+        """The newest run log's id (None while there is none)."""
+        metas, _ = self._state.runs.listing()
+        return str(metas[0]["run_id"]) if metas else None
+
+    def download_bytes(self, kind: str) -> tuple[str, bytes]:
+        """(file name, content) of the last run as CSV, MCAP or figure.
+
+        Raises:
+            InputError: no run yet, or an unknown kind. BimanualCmpError: the run's files cannot be read.
+        """
+        run_id = self.last_run_id()
+        if run_id is None:
+            raise InputError("no run recorded yet: start and stop a recording first")
+        runs = self._state.runs
+        data = runs.complete_csv_bytes(run_id)
+        if kind == "CSV":
+            return f"{run_id}.csv", data
+        table = RunTable.from_csv(data, runs.meta(run_id))
+        if kind == "MCAP":
+            return f"{run_id}.mcap", mcap_bytes(table)
+        if kind == "Figure":
+            return f"{run_id}.png", figure_png(table)
+        raise InputError(f"unknown download {kind!r}; expected one of {DOWNLOADS}")
+
+    def _on_download(self, event: viser.GuiEvent[viser.GuiButtonGroupHandle]) -> None:
+        client = event.client
+        if client is None:
+            return
+        try:
+            name, content = self.download_bytes(str(event.target.value))
+        except BimanualCmpError as exc:
+            self.gui_downloads.content = f"download refused: {exc}"
+            return
+        client.send_file_download(name, content, save_immediately=True)
+
     def on_pause_clicked(self) -> None:
         session = self._state.session
         if session is not None:
@@ -354,6 +472,11 @@ class SceneGui:
         self.gui_recording.label = "Stop recording" if snap.recording else "Start recording"
         self.gui_status.content = self.status_text()
         self.gui_metrics.content = metrics_text(session)
+        self.gui_variant.content = variant_text(snap.switches)
+        run_id = snap.recording or self.last_run_id()
+        self.gui_downloads.content = (
+            f"{'recording' if snap.recording else 'last run'}: `{run_id}`" if run_id else "no run recorded yet"
+        )
 
     def update_plots(self, session: SessionAPI) -> None:
         h = session.history()
@@ -371,6 +494,14 @@ class SceneGui:
         self.gui_plot_errors.data = (t, e_abs[-m:], e_rel[-m:])
         self.gui_plot_forces.data = (t, applied[-m:, 0], applied[-m:, 1], estimated[-m:, 0], estimated[-m:, 1])
         self.gui_plot_terms.data = (t, terms[-m:, 0], terms[-m:, 1], terms[-m:, 2])
+
+
+def variant_text(switches: Switches) -> str:
+    """The variant line and one line per term for the panel."""
+    variant = variant_name(switches)
+    head = f"**Variant: {variant}**" if variant else "**Custom switches** (none of the paper's variants)"
+    lines = [f"- `{n}` {'on' if getattr(switches, n) else 'off'}: {TERM_HELP[n]}" for n in SWITCH_NAMES]
+    return "\n".join([head, "", *lines])
 
 
 def metrics_text(session: SessionAPI) -> str:

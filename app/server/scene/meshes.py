@@ -1,4 +1,6 @@
-"""MuJoCo to viser: a mesh per primitive geom, a frame per body, force arrows and the absolute frames.
+"""MuJoCo to viser: a mesh per primitive geom, a frame per body, force arrows, the absolute frames, and
+what makes a push visible: a label per arm, the line between the hands (coloured by the relative
+error) and faint ghosts of the desired TCPs.
 
 Everything is created once (``build_robot_nodes``); ``update_nodes`` only moves what exists, from one
 snapshot. Nothing here reads or writes the simulation.
@@ -17,24 +19,45 @@ import viser.transforms as vtf
 from app.robot import ARMS, Arm
 from app.server.protocol import Snapshot
 
-#: Length of a force arrow per newton [m/N].
-FORCE_ARROW_M_PER_N = 0.01
+#: Length of a force arrow per newton [m/N]: 20 N is 0.3 m, beside the 0.25 m drag handle.
+FORCE_ARROW_M_PER_N = 0.015
 #: The estimated-force arrow is drawn this far beside the applied one (they are often equal) [m].
-ESTIMATED_ARROW_OFFSET_M = 0.03
+ESTIMATED_ARROW_OFFSET_M = 0.04
 #: Forces below this magnitude hide their arrow [N].
 FORCE_HIDE_BELOW_N = 0.5
 APPLIED_RGB = (150, 40, 230)  # purple: distinct from the gizmo axes (red, green, blue)
 ESTIMATED_RGB = (0, 175, 175)  # teal
 ABS_FRAME_RGB = {"actual": (240, 200, 0), "desired": (60, 200, 90)}
+#: The line between the hands: green at zero relative error, red from this |e_rel| on [m].
+HAND_LINE_RED_AT_M = 0.01
+HAND_LINE_RGB = ((40, 170, 80), (230, 160, 0), (215, 40, 40))  # 0, half, full HAND_LINE_RED_AT_M
+#: The desired TCPs' ghosts: faint green spheres.
+GHOST_RADIUS_M = 0.03
+GHOST_OPACITY = 0.3
+GHOST_RGB = (60, 200, 90)
+#: Each arm's label floats this high above its base [m].
+LABEL_HEIGHT_M = 0.85
+
+
+def hand_line_rgb(e_rel_m: float) -> tuple[int, int, int]:
+    """The colour of the line between the hands for a relative position error [m]: green, amber, red."""
+    s = float(np.clip(e_rel_m / HAND_LINE_RED_AT_M, 0.0, 1.0)) if np.isfinite(e_rel_m) else 1.0
+    lo, hi, w = (0, 1, 2 * s) if s <= 0.5 else (1, 2, 2 * s - 1)
+    a, b = np.array(HAND_LINE_RGB[lo], dtype=float), np.array(HAND_LINE_RGB[hi], dtype=float)
+    r, g, bl = (round(v) for v in a + w * (b - a))
+    return r, g, bl
 
 
 def force_arrow_points(
-    origin_m: np.ndarray, force_n: np.ndarray, m_per_n: float = FORCE_ARROW_M_PER_N, side_offset_m: float = 0.0
+    point_m: np.ndarray, force_n: np.ndarray, m_per_n: float = FORCE_ARROW_M_PER_N, side_offset_m: float = 0.0
 ) -> np.ndarray:
-    """Start and end of a force arrow drawn from a point.
+    """Start and end of a force arrow that pushes into a point (its head at the point).
+
+    The drag handle sits at the TCP or, while dragged, beyond it in the force's direction, so an
+    arrow ending at the TCP lies on the other side, beside the handle rather than under it.
 
     Args:
-        origin_m: where the force acts [m, world], shape (3,).
+        point_m: where the force acts [m, world], shape (3,).
         force_n: the force [N, world], shape (3,).
         m_per_n: arrow length per newton [m/N].
         side_offset_m: shift of the whole arrow perpendicular to the force (and horizontal when
@@ -43,14 +66,14 @@ def force_arrow_points(
     Returns:
         Array of shape (1, 2, 3) [m], as viser's ``add_arrows`` expects.
     """
-    o = np.asarray(origin_m, dtype=float)
+    head = np.asarray(point_m, dtype=float)
     f = np.asarray(force_n, dtype=float)
     if side_offset_m:
         side = np.cross(f, (0.0, 0.0, 1.0))
         if np.linalg.norm(side) < 1e-9 * max(1.0, float(np.linalg.norm(f))):
             side = np.array([0.0, 1.0, 0.0])  # a vertical (or zero) force
-        o = o + side_offset_m * side / np.linalg.norm(side)
-    return np.stack([o, o + m_per_n * f])[None].astype(np.float32)
+        head = head + side_offset_m * side / np.linalg.norm(side)
+    return np.stack([head - m_per_n * f, head])[None].astype(np.float32)
 
 
 def geom_mesh(geom_type: int, size: np.ndarray) -> trimesh.Trimesh | None:
@@ -140,6 +163,9 @@ class RobotNodes:
     body_ids: dict[str, int] = field(default_factory=dict)
     arrows: dict[tuple[Arm, str], viser.ArrowsHandle] = field(default_factory=dict)
     abs_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
+    labels: dict[Arm, viser.LabelHandle] = field(default_factory=dict)
+    ghosts: dict[Arm, viser.IcosphereHandle] = field(default_factory=dict)
+    hand_line: viser.LineSegmentsHandle | None = None
     last_tick: int = -1
 
 
@@ -167,15 +193,37 @@ def build_robot_nodes(scene: viser.SceneApi, model: mujoco.MjModel, snap: Snapsh
                 f"/{arm}/force/{kind}",
                 np.zeros((1, 2, 3), dtype=np.float32),
                 rgb,
-                shaft_radius=0.006,
-                head_radius=0.016,
-                head_length=0.035,
+                shaft_radius=0.009,
+                head_radius=0.025,
+                head_length=0.055,
                 visible=False,
             )
     for kind, colour in ABS_FRAME_RGB.items():
         nodes.abs_frames[kind] = scene.add_frame(
             f"/abs/{kind}", axes_length=0.12, axes_radius=0.005, origin_color=colour, visible=False
         )
+    tcp_d = snap.tcp_d_m if snap.tcp_d_m is not None else snap.tcp_m
+    for i, arm in enumerate(ARMS):
+        base = snap.body_pos[model.body(f"{arm}/base").id]
+        nodes.labels[arm] = scene.add_label(
+            f"/labels/{arm}",
+            f"{arm} arm",
+            position=base + np.array([0.0, 0.0, LABEL_HEIGHT_M]),
+            anchor="bottom-center",
+            font_screen_scale=1.3,
+        )
+        nodes.ghosts[arm] = scene.add_icosphere(
+            f"/{arm}/desired_tcp",
+            radius=GHOST_RADIUS_M,
+            color=GHOST_RGB,
+            opacity=GHOST_OPACITY,
+            cast_shadow=False,
+            receive_shadow=False,
+            position=tcp_d[i],
+        )
+    nodes.hand_line = scene.add_line_segments(
+        "/hands/line", snap.tcp_m[None].astype(np.float32), hand_line_rgb(snap.e_rel_m), thickness=0.008
+    )
     return nodes
 
 
@@ -198,6 +246,14 @@ def update_nodes(nodes: RobotNodes, snap: Snapshot, show_abs_frames: bool) -> No
             if show:
                 arrow.points = force_arrow_points(snap.tcp_m[i], forces[i], side_offset_m=offset)
             arrow.visible = show
+    if snap.tcp_d_m is not None:
+        for i, arm in enumerate(ARMS):
+            nodes.ghosts[arm].position = snap.tcp_d_m[i]
+    if nodes.hand_line is not None:
+        nodes.hand_line.points = snap.tcp_m[None].astype(np.float32)
+        nodes.hand_line.colors = np.broadcast_to(
+            np.array(hand_line_rgb(snap.e_rel_m), dtype=np.uint8), (1, 2, 3)
+        ).copy()
     if show_abs_frames:
         for kind, (p, R) in (("actual", snap.abs_pose), ("desired", snap.abs_pose_d)):
             nodes.abs_frames[kind].position = p

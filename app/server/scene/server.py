@@ -31,10 +31,30 @@ log = logging.getLogger(__name__)
 UPDATE_HZ = 40.0  # poses, arrows, handles, drag refresh
 GUI_SYNC_HZ = 5.0  # GUI values, metrics text, status
 PLOT_HZ = 4.0
-CAMERA_POSITION_M = (1.65, -1.05, 1.0)
-CAMERA_LOOK_AT_M = (0.45, 0.12, 0.22)
+#: Where the initial camera looks from: behind the arms and above (world), so that the left arm is on
+#: the left of the screen and both arms are at the same depth.
+CAMERA_DIRECTION = (-1.0, -0.2, 0.75)
+#: viser's default vertical field of view [rad], and the room left around the arms in the view.
+CAMERA_FOV_RAD = np.deg2rad(75.0)
+CAMERA_MARGIN = 1.2
 #: What may go wrong in one update of the scene (a client leaving mid-send, a session restarting).
 SCENE_ERRORS = (RuntimeError, ValueError, KeyError, OSError)
+
+
+def framing_camera(
+    points_m: np.ndarray, direction: tuple[float, float, float] = CAMERA_DIRECTION, fov_rad: float = CAMERA_FOV_RAD
+) -> tuple[np.ndarray, np.ndarray]:
+    """A camera (position, look-at) [m] that sees every point, looking at their centre from a direction.
+
+    The points' bounding sphere (centre of their box, radius to the farthest point) fits in the
+    field of view with CAMERA_MARGIN to spare.
+    """
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    centre = 0.5 * (p.min(axis=0) + p.max(axis=0))
+    radius = max(float(np.linalg.norm(p - centre, axis=1).max()), 0.1)
+    d = np.asarray(direction, dtype=float)
+    distance = CAMERA_MARGIN * radius / np.sin(0.5 * fov_rad)
+    return centre + distance * d / np.linalg.norm(d), centre
 
 
 class SceneServer:
@@ -102,8 +122,6 @@ class SceneServer:
                 "free it or choose another port for the 3D scene"
             )
         self._server = server
-        server.initial_camera.position = CAMERA_POSITION_M
-        server.initial_camera.look_at = CAMERA_LOOK_AT_M
         server.initial_camera.up = (0.0, 0.0, 1.0)
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
@@ -163,7 +181,13 @@ class SceneServer:
         with self._lock:
             if self._built.is_set():
                 return
-            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, session.snapshot())
+            snap = session.snapshot()
+            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
+            position, look_at = framing_camera(np.vstack([snap.body_pos[1:], snap.tcp_m]))
+            self.server.initial_camera.position = position
+            self.server.initial_camera.look_at = look_at
+            for client in self.server.get_clients().values():  # those that came while it was learning
+                client.camera.position, client.camera.look_at = position, look_at
             self.gui.build(self.server.gui, session)
             self._built.set()
         for client in self.server.get_clients().values():
