@@ -23,6 +23,8 @@ from app.server.protocol import Snapshot
 FORCE_ARROW_M_PER_N = 0.015
 #: The estimated-force arrow is drawn this far beside the applied one (they are often equal) [m].
 ESTIMATED_ARROW_OFFSET_M = 0.04
+#: Both arrows end this far above the TCP, clear of the flange and of the line between the hands [m].
+ARROW_LIFT_M = 0.07
 #: Forces below this magnitude hide their arrow [N].
 FORCE_HIDE_BELOW_N = 0.5
 APPLIED_RGB = (150, 40, 230)  # purple: distinct from the gizmo axes (red, green, blue)
@@ -32,8 +34,8 @@ ABS_FRAME_RGB = {"actual": (240, 200, 0), "desired": (60, 200, 90)}
 HAND_LINE_RED_AT_M = 0.01
 HAND_LINE_RGB = ((40, 170, 80), (230, 160, 0), (215, 40, 40))  # 0, half, full HAND_LINE_RED_AT_M
 #: The desired TCPs' ghosts: faint green spheres.
-GHOST_RADIUS_M = 0.03
-GHOST_OPACITY = 0.3
+GHOST_RADIUS_M = 0.05  # a little wider than the flange, so it shows around the hand
+GHOST_OPACITY = 0.25
 GHOST_RGB = (60, 200, 90)
 #: Each arm's label floats this high above its base [m].
 LABEL_HEIGHT_M = 0.85
@@ -244,7 +246,8 @@ def update_nodes(nodes: RobotNodes, snap: Snapshot, show_abs_frames: bool) -> No
             arrow = nodes.arrows[(arm, kind)]
             show = float(np.linalg.norm(forces[i])) >= FORCE_HIDE_BELOW_N
             if show:
-                arrow.points = force_arrow_points(snap.tcp_m[i], forces[i], side_offset_m=offset)
+                head = snap.tcp_m[i] + np.array([0.0, 0.0, ARROW_LIFT_M])
+                arrow.points = force_arrow_points(head, forces[i], side_offset_m=offset)
             arrow.visible = show
     if snap.tcp_d_m is not None:
         for i, arm in enumerate(ARMS):

@@ -17,9 +17,11 @@ import logging
 import threading
 import time
 
+import mujoco
 import numpy as np
 import viser
 
+from app.robot import SCENE_PATH
 from app.server.scene.gui import SceneGui
 from app.server.scene.handles import ForceHandles
 from app.server.scene.meshes import RobotNodes, build_robot_nodes, set_abs_frames_visible, update_nodes
@@ -33,10 +35,10 @@ GUI_SYNC_HZ = 5.0  # GUI values, metrics text, status
 PLOT_HZ = 4.0
 #: Where the initial camera looks from: behind the arms and above (world), so that the left arm is on
 #: the left of the screen and both arms are at the same depth.
-CAMERA_DIRECTION = (-1.0, -0.2, 0.75)
+CAMERA_DIRECTION = (-1.0, -0.15, 0.9)
 #: viser's default vertical field of view [rad], and the room left around the arms in the view.
 CAMERA_FOV_RAD = np.deg2rad(75.0)
-CAMERA_MARGIN = 1.2
+CAMERA_MARGIN = 1.5
 #: What may go wrong in one update of the scene (a client leaving mid-send, a session restarting).
 SCENE_ERRORS = (RuntimeError, ValueError, KeyError, OSError)
 
@@ -55,6 +57,15 @@ def framing_camera(
     d = np.asarray(direction, dtype=float)
     distance = CAMERA_MARGIN * radius / np.sin(0.5 * fov_rad)
     return centre + distance * d / np.linalg.norm(d), centre
+
+
+def home_points() -> np.ndarray:
+    """The bodies and TCP sites of the scene model at its home keyframe [m] (what the camera frames)."""
+    model = mujoco.MjModel.from_xml_path(str(SCENE_PATH))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    mujoco.mj_kinematics(model, data)
+    return np.vstack([data.xpos[1:], data.site_xpos])
 
 
 class SceneServer:
@@ -123,6 +134,8 @@ class SceneServer:
             )
         self._server = server
         server.initial_camera.up = (0.0, 0.0, 1.0)
+        # set before any client connects (viser sends the initial camera on connect)
+        server.initial_camera.position, server.initial_camera.look_at = framing_camera(home_points())
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
         self.gui.build_status(server.gui)
@@ -183,11 +196,6 @@ class SceneServer:
                 return
             snap = session.snapshot()
             self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
-            position, look_at = framing_camera(np.vstack([snap.body_pos[1:], snap.tcp_m]))
-            self.server.initial_camera.position = position
-            self.server.initial_camera.look_at = look_at
-            for client in self.server.get_clients().values():  # those that came while it was learning
-                client.camera.position, client.camera.look_at = position, look_at
             self.gui.build(self.server.gui, session)
             self._built.set()
         for client in self.server.get_clients().values():
