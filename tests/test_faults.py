@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from serving import serve_command
 
+from app.cmp.store import cmp_filename
 from app.errors import DivergenceError
-from app.learning import cmp_filename
 from app.loadtest import free_port
 from app.robot import Robot
 from app.server.protocol import SetHandleForce

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.controller import Reference
+from app.control import Reference
 from app.robot import Robot
 from app.server.hold import held_reference
 from app.server.protocol import PlayTrajectory

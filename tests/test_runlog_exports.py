@@ -17,9 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.controller import VARIANTS
+from app.control import VARIANTS
 from app.errors import InputError
-from app.experiment import PushProfile
 from app.robot import ARMS, Robot
 from app.server.columns import GROUPS, RunLayout, gain_unit, parse_name
 from app.server.export import (
@@ -48,6 +47,7 @@ from app.server.protocol import (
 )
 from app.server.runlog import RunStore
 from app.server.session import LiveSession
+from app.sim import PushProfile
 
 DECIMATION = 5
 DRAG_N = (0.0, 15.0, 0.0)

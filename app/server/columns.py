@@ -21,7 +21,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 
-from app.controller import VFT_TRANSLATIONS, Gains
+from app.control import VFT_TRANSLATIONS, Gains
 from app.robot import ARMS
 from app.server.events import SWITCH_NAMES
 
@@ -30,7 +30,7 @@ DEFAULT_DECIMATION = 10
 
 #: How a group spreads over columns: "one" column, one per "joint", per "arm", per arm and axis
 #: ("arm_xyz"), per arm and quaternion component ("arm_wxyz"), per task coordinate ("task": x, y, z
-#: in m, rx, ry, rz in rad), one per gain of app.controller.Gains ("gains") or per switch ("switches").
+#: in m, rx, ry, rz in rad), one per gain of app.control.Gains ("gains") or per switch ("switches").
 Spread = Literal["one", "joint", "arm", "arm_xyz", "arm_wxyz", "task", "gains", "switches"]
 
 AXES = ("x", "y", "z")
@@ -44,7 +44,7 @@ TASK_COORDINATES = (
     ("ry", "rad", "orientation about y"),
     ("rz", "rad", "orientation about z"),
 )
-#: Units of the gains, by the ending of their field name in app.controller.Gains.
+#: Units of the gains, by the ending of their field name in app.control.Gains.
 GAIN_UNITS = (
     ("_nms_per_rad", "N m s/rad"),
     ("_nm_per_rad", "N m/rad"),
@@ -124,7 +124,7 @@ GROUPS: tuple[Group, ...] = (
 
 
 def gain_unit(field_name: str) -> str:
-    """The unit of a gain of app.controller.Gains, from the ending of its name.
+    """The unit of a gain of app.control.Gains, from the ending of its name.
 
     Raises:
         ValueError: a gain whose name has no known unit ending (add it to GAIN_UNITS).

@@ -7,22 +7,13 @@ same thing.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import fields
 
 import numpy as np
 
-from app.controller import VARIANTS, Gains, Switches
+from app.control import Gains, Switches, variant_of
 
 SWITCH_NAMES: tuple[str, ...] = Switches._fields
-
-
-def variant_name(switches: Sequence[bool]) -> str | None:
-    """The paper's variant these switches (tau_rec, tau_biman, tau_vft) form, if any."""
-    for name, sw in VARIANTS.items():
-        if tuple(sw) == tuple(bool(s) for s in switches):
-            return name
-    return None
 
 
 def switch_message(name: str, on: bool) -> str:
@@ -32,7 +23,7 @@ def switch_message(name: str, on: bool) -> str:
 def switches_message(before: Switches, after: Switches) -> str:
     """E.g. "tau_biman on (variant biman)"; "switches unchanged (variant entire)" when nothing changed."""
     changed = [switch_message(n, bool(a)) for n, b, a in zip(SWITCH_NAMES, before, after, strict=True) if b != a]
-    variant = variant_name(after)
+    variant = variant_of(after)
     return f"{', '.join(changed) or 'switches unchanged'} ({f'variant {variant}' if variant else 'no paper variant'})"
 
 

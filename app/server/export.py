@@ -36,7 +36,7 @@ from typing import IO, TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from app import __version__
-from app.controller import VFT_TRANSLATIONS
+from app.control import VFT_TRANSLATIONS, Switches, variant_of
 from app.errors import InputError
 from app.robot import ARMS
 from app.server.columns import AXES, GAIN_NAMES, QUATERNION, SWITCH_NAMES, parse_name
@@ -46,7 +46,6 @@ from app.server.events import (
     push_flag_message,
     switch_message,
     translation_message,
-    variant_name,
 )
 
 if TYPE_CHECKING:
@@ -450,7 +449,7 @@ def _row_messages(table: RunTable) -> Iterator[tuple[int, dict[str, Any]]]:
             },
             "/controller": {
                 "switches": dict(zip(SWITCH_NAMES, (bool(s) for s in switches[i]), strict=True)),
-                "variant": variant_name(switches[i]),
+                "variant": variant_of(Switches(*(bool(s) for s in switches[i]))),
                 "vft_translation": _translation(float(translation[i])),
                 "gains": dict(zip(GAIN_NAMES, (float(g) for g in gains[i]), strict=True)),
                 "episode": int(episode[i]),
@@ -586,7 +585,7 @@ def run_figure(table: RunTable, dpi: int = 110) -> Figure:
         ax.legend(loc="upper right", fontsize=7, ncol=3)
     seen: list[str] = []
     for row in table.cols([f"{n}_on" for n in SWITCH_NAMES]) > 0.5:
-        name = variant_name(row) or "custom"
+        name = variant_of(Switches(*(bool(s) for s in row))) or "custom"
         if not seen or seen[-1] != name:
             seen.append(name)
     note = f" · {table.meta['note']}" if table.meta.get("note") else ""

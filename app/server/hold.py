@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.controller import Reference
+from app.control import Reference
 
 #: Rows of a held reference (build_reference's consumers expect at least two samples).
 HELD_ROWS = 2

@@ -20,10 +20,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from app.controller import Gains, Switches, VftTranslation
+from app.control import Gains, Switches, VftTranslation
 from app.errors import InputError
-from app.experiment import PushProfile
 from app.server.columns import DEFAULT_DECIMATION
+from app.sim import PushProfile
 
 
 # -- commands --------------------------------------------------------------------------------------

@@ -22,15 +22,15 @@ import mujoco
 import numpy as np
 
 from app.cmp import CMP
-from app.controller import (
+from app.control import (
     VFT_TRANSLATIONS,
     Controller,
     ControllerConfig,
     Reference,
+    reference_from_cmp,
     safety_torque,
 )
 from app.errors import BimanualCmpError, DivergenceError, InputError, StorageError
-from app.experiment import PushProfile, reference_from_cmp
 from app.kinematics import ArmKinematics, absolute_position, absolute_rotation, tcp_targets
 from app.robot import ARMS, Robot, check_arm
 from app.server import events as event_text
@@ -59,7 +59,7 @@ from app.server.protocol import (
     loop_health,
 )
 from app.server.runlog import RunLimits, RunRecorder, RunStore, reason_of
-from app.sim import MAX_PUSH_N, Plant, SensorConfig
+from app.sim import MAX_PUSH_N, Plant, PushProfile, SensorConfig
 
 #: Handle forces are clamped to this magnitude [N] before they reach the plant.
 MAX_HANDLE_FORCE_N = 60.0
@@ -291,9 +291,14 @@ class LiveSession:
 
     def warm_up(self) -> None:
         """Run two ticks and reset, so the first real tick pays no one-off cost (numba loads or compiles
-        its kernels here: seconds on a machine with an empty cache). Nothing of it stays visible."""
+        its kernels here: seconds on a machine with an empty cache), once more with the trajectory held
+        (its short reference costs another compilation, ~1 s). Nothing of it stays visible."""
         self.tick()
         self.tick()
+        self._playing = False
+        self._hold_or_play()
+        self.tick()
+        self._playing = True
         self._reset()
         self._tick = 0
         self._episode = 0
@@ -531,9 +536,9 @@ class LiveSession:
         """Give the controller the task's reference, or, while the trajectory is stopped, the current
         instant held at rest (app.server.hold: without it the instant's desired velocity leaves an error)."""
         if self._playing:
-            self.controller.reference = self.reference
+            self.controller.set_reference(self.reference)
         else:
-            self.controller.reference = held_reference(self.reference, self.reference.row(self._traj_t))
+            self.controller.set_reference(held_reference(self.reference, self.reference.row(self._traj_t)))
 
     def _apply_forces(self) -> None:
         t = self.plant.t_s

@@ -12,10 +12,9 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import Depends, HTTPException, Request
 
-from app.controller import Gains, Switches
+from app.control import Gains, Switches
 from app.errors import BimanualCmpError, InputError, ModelMismatchError, StorageError, UnknownNameError
 from app.server.api.schemas import GainsModel, SwitchesModel, ValidationIssue
-from app.server.events import variant_name
 from app.server.protocol import Command, CommandResult, Snapshot
 from app.server.session import SessionAPI
 from app.server.state import ServerState
@@ -110,11 +109,6 @@ def finite(value: float) -> float:
 def vec(a: np.ndarray) -> list[float]:
     """A 1-D array as a list of JSON-safe floats."""
     return [finite(v) for v in np.asarray(a, dtype=float).ravel()]
-
-
-def variant_of(switches: Switches) -> str | None:
-    """The name of the paper's variant these switches form, if any."""
-    return variant_name(switches)
 
 
 def switches_model(switches: Switches) -> SwitchesModel:

@@ -1,7 +1,7 @@
 """Request and response models of the HTTP API (pydantic).
 
 Request bodies are strict: unknown fields, NaN/inf, ``true`` for a number and ``"25"`` for a number
-are refused (422). The gain models are derived from app.controller.Gains and its GAIN_BOUNDS, the
+are refused (422). The gain models are derived from app.control.Gains and its GAIN_LIMITS, the
 variant and translation names from VARIANTS and VftTranslation: each is written once.
 """
 
@@ -23,11 +23,11 @@ from pydantic import (
     model_validator,
 )
 
-from app.controller import GAIN_BOUNDS, VARIANTS, Gains, VftTranslation
-from app.experiment import PushProfile
+from app.control import GAIN_LIMITS, VARIANTS, Gains, VftTranslation
 from app.robot import ARMS
 from app.server.columns import DEFAULT_DECIMATION
 from app.server.runlog import RUN_ID_PATTERN
+from app.sim import PushProfile
 
 #: Largest request body accepted, for every request [bytes].
 MAX_BODY_BYTES = 16 * 1024
@@ -114,7 +114,7 @@ class SwitchesModel(BaseModel):
 
 
 def _gain_field(name: str, optional: bool) -> Any:
-    lo, hi = GAIN_BOUNDS[name]
+    lo, hi = GAIN_LIMITS[name].low, GAIN_LIMITS[name].high
     kind = StrictFloat | None if optional else float
     return (kind, Field(None if optional else ..., ge=lo, le=hi, description=f"[{lo:g}, {hi:g}]"))
 
@@ -122,10 +122,10 @@ def _gain_field(name: str, optional: bool) -> Any:
 if TYPE_CHECKING:  # the models are made from Gains' fields at import; mypy sees their bases
     GainsModel = BaseModel
 else:
-    #: All gains of the controller (SI units; the fields and limits of app.controller.Gains).
+    #: All gains of the controller (SI units; the fields and limits of app.control.Gains).
     GainsModel = create_model(
         "GainsModel",
-        __doc__="All gains of the controller (SI units; see app.controller.Gains and GAIN_BOUNDS).",
+        __doc__="All gains of the controller (SI units; see app.control.Gains and GAIN_LIMITS).",
         **{f.name: _gain_field(f.name, False) for f in fields(Gains)},
     )
 
@@ -272,11 +272,11 @@ class SwitchesResponse(BaseModel):
 if TYPE_CHECKING:
     GainsUpdate = RequestModel
 else:
-    #: Any subset of the gains; the others keep their value. Each within GAIN_BOUNDS (422 otherwise).
+    #: Any subset of the gains; the others keep their value. Each within GAIN_LIMITS (422 otherwise).
     GainsUpdate = create_model(
         "GainsUpdate",
         __base__=RequestModel,
-        __doc__="Any subset of the gains; the others keep their value (limits: app.controller.GAIN_BOUNDS).",
+        __doc__="Any subset of the gains; the others keep their value (limits: app.control.GAIN_LIMITS).",
         **{f.name: _gain_field(f.name, True) for f in fields(Gains)},
     )
 

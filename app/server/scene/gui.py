@@ -22,11 +22,9 @@ import numpy as np
 import viser
 from viser import uplot
 
-from app.controller import GAIN_BOUNDS, Gains, Switches, VftTranslation
+from app.control import GAIN_LIMITS, TERM_HELP, Gains, Switches, VftTranslation, variant_of
 from app.errors import BimanualCmpError, InputError
-from app.experiment import PushProfile
 from app.robot import ARMS
-from app.server.events import variant_name
 from app.server.export import RunTable, figure_png, mcap_bytes
 from app.server.protocol import (
     Pause,
@@ -44,7 +42,7 @@ from app.server.protocol import (
 from app.server.scene.handles import submit_quietly
 from app.server.session import SessionAPI
 from app.server.state import ServerState
-from app.sim import MAX_PUSH_N
+from app.sim import MAX_PUSH_N, PushProfile
 
 if TYPE_CHECKING:
     from viser._gui_handles import GuiProgressBarHandle  # not exported by viser 1.1.1
@@ -57,20 +55,9 @@ USER_EDIT_HOLD_S = 0.5
 EVENTS_SHOWN = 5
 SWITCH_NAMES = tuple(Switches._fields)
 TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
-#: Gain sliders: field of Gains -> (label, step); their ranges are app.controller.GAIN_BOUNDS.
-GAIN_SLIDERS: dict[str, tuple[str, float]] = {
-    "K_q_nm_per_rad": ("K_q [Nm/rad]", 1.0),
-    "K_abs_pos_n_per_m": ("K_abs position [N/m]", 1.0),
-    "K_rel_pos_n_per_m": ("K_rel position [N/m]", 10.0),
-    "K_rel_rot_nm_per_rad": ("K_rel rotation [Nm/rad]", 0.5),
-}
+#: The gains with a slider; label, range and step are app.control.GAIN_LIMITS'.
+GAIN_SLIDERS: tuple[str, ...] = ("K_q_nm_per_rad", "K_abs_pos_n_per_m", "K_rel_pos_n_per_m", "K_rel_rot_nm_per_rad")
 PLOT_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c")
-#: One line per feed-forward term: what it does (shown beside the switches and as their hints).
-TERM_HELP = {
-    "tau_rec": "the CMP's learned task torque at the current phase: carries the load",
-    "tau_biman": "stiff spring on the hands' distance, soft on their mean pose: keeps the grip",
-    "tau_vft": "the force felt on one arm is applied to the other too: both yield together",
-}
 #: The paper's perturbation (app.experiment.PushProfile's defaults: 20 N on the left TCP along +y), at once.
 PAPER_PUSH = replace(PushProfile(), start_s=0.0)
 #: Why "stop trajectory" can leave a small error (app.server.hold).
@@ -88,8 +75,8 @@ def assign(handle: Any, value: Any) -> None:
 
 
 def valid_gain(field: str, value: Any) -> bool:
-    """Whether value is a finite number within GAIN_BOUNDS[field]."""
-    lo, hi = GAIN_BOUNDS[field]
+    """Whether value is a finite number within GAIN_LIMITS[field]."""
+    lo, hi = GAIN_LIMITS[field].low, GAIN_LIMITS[field].high
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and lo <= value <= hi
 
 
@@ -153,8 +140,8 @@ class SceneGui:
                 self.on_translation_changed(event.target.value)
 
         with gui.add_folder("Gains", order=20):
-            for field, (label, step) in GAIN_SLIDERS.items():
-                lo, hi = GAIN_BOUNDS[field]
+            for field in GAIN_SLIDERS:
+                lo, hi, step, label = GAIN_LIMITS[field]
                 value = float(np.clip(getattr(snap.gains, field), lo, hi))
                 slider = gui.add_slider(label, min=lo, max=hi, step=step, initial_value=value)
                 slider.on_update(self._gain_callback(field))
@@ -498,7 +485,7 @@ class SceneGui:
 
 def variant_text(switches: Switches) -> str:
     """The variant line and one line per term for the panel."""
-    variant = variant_name(switches)
+    variant = variant_of(switches)
     head = f"**Variant: {variant}**" if variant else "**Custom switches** (none of the paper's variants)"
     lines = [f"- `{n}` {'on' if getattr(switches, n) else 'off'}: {TERM_HELP[n]}" for n in SWITCH_NAMES]
     return "\n".join([head, "", *lines])
