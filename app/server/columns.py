@@ -109,8 +109,8 @@ GROUPS: tuple[Group, ...] = (
     Group("estimated_n", "N", "external force on the {arm} arm estimated from joint torques, world {axis}", "arm_xyz"),
     Group("drag_on", "1", "1 while someone drags the {arm} arm's handle in the 3D scene", "arm"),
     Group("push_on", "1", "1 while a scripted push acts on the {arm} arm", "arm"),
-    Group("e_abs", "", "absolute task error (desired - measured, world), {axis}", "task"),
-    Group("e_rel", "", "relative task error (desired - measured, world), {axis}", "task"),
+    Group("e_abs", "", "absolute task error (desired - measured), {axis}", "task"),
+    Group("e_rel", "", "relative task error (desired - measured), {axis}", "task"),
     Group("switch", "1", "1 while {axis} is switched on", "switches"),
     Group(
         "vft_translation",

@@ -1,0 +1,328 @@
+"""The demo in a real browser (Playwright driving Debian's Chromium): drags, the scene panel, downloads, docs.
+
+One ``python -m app serve`` subprocess serves every test. The trajectory is stopped first (the arms
+hold still), so a handle's screen position follows from the scene's initial camera (framed from the
+model, app.server.scene.server.framing_camera) and the TCP's position in ``/api/state``.
+
+Also measured here: the latency from the browser's pointer event on a handle to the loop applying
+that handle's force at the TCP (the loop's "drag" event carries its wall time; both clocks are this
+machine's). It is printed and bounded loosely: the machine is shared.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import httpx
+import numpy as np
+import pytest
+from serving import serve_command, stop_server
+
+from app.loadtest import free_port
+from app.robot import ARMS
+from app.server.scene.server import CAMERA_FOV_RAD, framing_camera, home_points
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Browser, Page
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-gl=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+REPO = Path(__file__).resolve().parent.parent
+START_TIMEOUT_S = 150.0
+UI_TIMEOUT_MS = 20_000
+SCENE_SETTLE_MS = 8_000  # software WebGL: the first frames take seconds
+#: The drag handles' scale in the scene (app.server.scene.handles: transform controls of scale 0.25 m).
+HANDLE_SCALE_M = 0.25
+LATENCY_SAMPLES_PER_ARM = 10
+LATENCY_VIEWPORT = (800, 500)
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} is missing")
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+expect = sync_api.expect
+
+
+@dataclass
+class Server:
+    proc: subprocess.Popen[bytes]
+    client: httpx.Client
+    base: str
+    scene: str
+    log: Path
+    latency_ms: list[float] = field(default_factory=list)
+
+    def get(self, path: str, **params: Any) -> dict[str, Any]:
+        """A GET of the API, retried while the loop is briefly reported not ready (a shared machine)."""
+        deadline = time.monotonic() + 5.0
+        while True:
+            r = self.client.get(path, params=params)
+            if r.status_code != 503 or time.monotonic() > deadline:
+                assert r.status_code == 200, r.text
+                out: dict[str, Any] = r.json()
+                return out
+            time.sleep(0.05)
+
+    def state(self) -> dict[str, Any]:
+        return self.get("/api/state")
+
+    def events_after(self, seq: int) -> list[dict[str, Any]]:
+        events: list[dict[str, Any]] = self.get("/api/events", after=seq)["events"]
+        return events
+
+    def last_seq(self) -> int:
+        return int(self.get("/api/events", after=0)["last_seq"])
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    tmp = tmp_path_factory.mktemp("demo")
+    data, log = tmp / "data", tmp / "server.log"
+    port, viser_port = free_port(), free_port()
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            serve_command(port, viser_port, data),
+            cwd=REPO,
+            stdout=out,
+            stderr=out,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+    base = f"http://127.0.0.1:{port}"
+    client = httpx.Client(base_url=base, timeout=10.0)
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            assert proc.poll() is None, log.read_text(errors="replace")
+            assert time.monotonic() < deadline, f"the server did not become ready:\n{log.read_text(errors='replace')}"
+            try:
+                health = client.get("/api/health").json()
+            except httpx.TransportError:
+                time.sleep(0.2)
+                continue
+            if health["ready"]:
+                break
+            time.sleep(0.2)
+        scene = health.get("scene_url") or f"http://127.0.0.1:{health['viser_port']}/"
+        srv = Server(proc, client, base, scene, log)
+        assert client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
+        yield srv
+    finally:
+        client.close()
+        stop_server(proc)
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with sync_api.sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield b
+        b.close()
+
+
+def open_scene(browser: Browser, server: Server, width: int, height: int) -> Page:
+    """The 3D scene in a fresh context, rendered, with the browser's pointer-down times recorded."""
+    context = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
+    page = context.new_page()
+    page.add_init_script(
+        "window.__downs = []; window.addEventListener('pointerdown',"
+        " e => window.__downs.push(performance.timeOrigin + e.timeStamp), true);"
+    )
+    page.goto(server.scene)
+    expect(page.locator("canvas").first).to_be_visible(timeout=60_000)
+    expect(page.get_by_text("Variant:")).to_be_visible(timeout=60_000)  # the panel is built
+    page.wait_for_timeout(SCENE_SETTLE_MS)
+    return page
+
+
+@pytest.fixture(scope="module")
+def scene_page(browser: Browser, server: Server) -> Iterator[Page]:
+    """The 3D scene at 1400x900."""
+    page = open_scene(browser, server, 1400, 900)
+    yield page
+    page.context.close()
+
+
+# -- geometry --------------------------------------------------------------------------------------
+def screen_point(page: Page, world_m: np.ndarray) -> tuple[float, float]:
+    """Where a world point appears on the scene's canvas (the initial camera, a perspective projection)."""
+    box = page.locator("canvas").first.bounding_box()
+    assert box is not None
+    position, look_at = framing_camera(home_points())
+    forward = (look_at - position) / np.linalg.norm(look_at - position)
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    v = np.asarray(world_m) - position
+    depth = v @ forward
+    t = np.tan(0.5 * CAMERA_FOV_RAD)
+    aspect = box["width"] / box["height"]
+    x_ndc = (v @ right) / (depth * t * aspect)
+    y_ndc = (v @ up) / (depth * t)
+    return box["x"] + 0.5 * (1 + x_ndc) * box["width"], box["y"] + 0.5 * (1 - y_ndc) * box["height"]
+
+
+def drag_handle(page: Page, server: Server, arm: str) -> tuple[float, float]:
+    """Press the arm's handle (its +z arrow), move it up; returns (peak |force| [N], pointer-down wall time [s]).
+
+    Tries a few points along the arrow (its thin shaft is a few pixels wide in software rendering).
+    """
+    for frac in (0.55, 0.4, 0.7, 0.3, 0.85):
+        tcp = np.array(server.state()["tcp_m"][arm])
+        x, y = screen_point(page, tcp + np.array([0.0, 0.0, frac * HANDLE_SCALE_M]))
+        page.mouse.move(x, y)
+        page.mouse.down()
+        force = 0.0
+        for step in range(1, 9):
+            page.mouse.move(x, y - 6 * step)
+            page.wait_for_timeout(40)
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and force < 1.0:
+            force = float(np.linalg.norm(server.state()["applied_n"][arm]))
+            time.sleep(0.02)
+        page.mouse.up()
+        down_wall_s = float(page.evaluate("window.__downs[window.__downs.length - 1]")) / 1e3
+        if force >= 1.0:
+            return force, down_wall_s
+    raise AssertionError(f"no drag of the {arm} handle reached the session; see {server.log}")
+
+
+def wait_released(server: Server, arm: str, timeout_s: float = 2.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while np.linalg.norm(server.state()["applied_n"][arm]) > 0.0:
+        assert time.monotonic() < deadline, f"the {arm} handle's force outlived the release"
+        time.sleep(0.02)
+
+
+# -- the scene -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("arm", ARMS)
+def test_dragging_each_handle_pushes_that_arm(scene_page: Page, server: Server, arm: str) -> None:
+    force, _ = drag_handle(scene_page, server, arm)
+    assert force > 1.0
+    other = ARMS[1 - ARMS.index(arm)]
+    assert np.linalg.norm(server.state()["applied_n"][other]) == 0.0
+    wait_released(server, arm)
+
+
+def test_each_switch_in_the_scene_panel_toggles_the_controller(scene_page: Page, server: Server) -> None:
+    for name in ("tau_rec", "tau_biman", "tau_vft"):
+        before = server.state()["switches"][name]
+        scene_page.get_by_label(name, exact=True).click()
+        deadline = time.monotonic() + 5.0
+        while server.state()["switches"][name] == before:
+            assert time.monotonic() < deadline, f"clicking {name} in the scene did not change the controller"
+            time.sleep(0.05)
+        scene_page.get_by_label(name, exact=True).click()  # and back
+        while server.state()["switches"][name] != before:
+            assert time.monotonic() < deadline + 5.0, f"clicking {name} again did not switch it back"
+            time.sleep(0.05)
+    expect(scene_page.get_by_text("Variant: entire")).to_be_visible(timeout=UI_TIMEOUT_MS)
+
+
+@pytest.mark.parametrize("button", ["Push", "Replay the paper's push"])
+def test_scripted_pushes_from_the_scene(scene_page: Page, server: Server, button: str) -> None:
+    seq = server.last_seq()
+    scene_page.get_by_role("button", name=button, exact=True).click()
+    peak, deadline = 0.0, time.monotonic() + 4.0
+    while time.monotonic() < deadline and peak < 5.0:
+        peak = max(peak, float(np.linalg.norm(server.state()["applied_n"]["left"])))
+        time.sleep(0.05)
+    assert peak >= 5.0, f"{button}: no push reached the left arm"
+    pushes = [e for e in server.events_after(seq) if e["kind"] == "push"]
+    assert pushes and "20 N peak along (0, 1, 0)" in pushes[-1]["message"]
+    server.client.post("/api/control", json={"action": "reset"})  # end the push (the trajectory stays held)
+    wait_released(server, "left", 3.0)
+
+
+def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
+    """Pointer down on a handle (browser event time) to the loop applying that handle's force (event time).
+
+    In a small window: software WebGL renders each frame on the CPU, and the page's script (which
+    sends the drag) waits for the frame in progress, so the window's size is part of the figure.
+    """
+    page = open_scene(browser, server, LATENCY_VIEWPORT[0], LATENCY_VIEWPORT[1])
+    samples = []
+    for arm in ARMS:
+        for _ in range(LATENCY_SAMPLES_PER_ARM):
+            seq = server.last_seq()
+            _, down_wall_s = drag_handle(page, server, arm)
+            started = f"drag on the {arm} arm"
+            starts = [e for e in server.events_after(seq) if e["kind"] == "drag" and e["message"] == started]
+            assert starts, "the drag was not reported"
+            samples.append(1e3 * (starts[0]["t_wall"] - down_wall_s))
+            wait_released(server, arm)
+    page.context.close()
+    lat = np.array(samples)
+    server.latency_ms.extend(samples)
+    report = {
+        "n": len(lat),
+        "p50_ms": float(np.percentile(lat, 50)),
+        "p99_ms": float(np.percentile(lat, 99)),
+        "viewport": list(LATENCY_VIEWPORT),
+        "load_average_1min": os.getloadavg()[0],
+    }
+    print("drag-to-force latency:", json.dumps(report))
+    (REPO / "out").mkdir(exist_ok=True)
+    (REPO / "out" / "drag_latency.json").write_text(json.dumps(report | {"samples_ms": samples}, indent=1))
+    assert np.all(lat > 0.0), "a force before its pointer event: the clocks disagree"
+    # the target is p99 < 50 ms; the bound is loose because the test machine is shared and renders in software
+    assert report["p50_ms"] < 1000.0
+
+
+# -- the landing page and the docs -----------------------------------------------------------------
+def test_downloads_from_the_landing_page(browser: Browser, server: Server, tmp_path: Path) -> None:
+    context = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
+    page = context.new_page()
+    page.goto(f"{server.base}/?scene=0")
+    expect(page.locator("#status")).to_have_attribute("data-status", "running", timeout=UI_TIMEOUT_MS)
+    record = page.locator("#btn-record")
+    expect(record).to_be_enabled(timeout=UI_TIMEOUT_MS)
+    with page.expect_response("**/api/runs/start"):
+        record.click()
+    page.wait_for_timeout(1200)
+    with page.expect_response("**/api/runs/stop"):
+        record.click()
+    run_id = server.client.get("/api/runs").json()["runs"][0]["run_id"]
+    magic = {"CSV": b"t_s,episode,", "MCAP": b"\x89MCAP0\r\n", "figure": b"\x89PNG\r\n\x1a\n"}
+    for label, start in magic.items():
+        link = page.locator(f"#runs tr:has-text('{run_id}') a", has_text=label)
+        expect(link).to_be_visible(timeout=UI_TIMEOUT_MS)
+        with page.expect_download() as download:
+            link.click()
+        path = tmp_path / download.value.suggested_filename
+        download.value.save_as(path)
+        assert path.name.startswith(run_id)
+        assert path.read_bytes().startswith(start), label
+    context.close()
+
+
+def test_docs_page_loads_with_no_request_leaving_the_server(browser: Browser, server: Server) -> None:
+    context = browser.new_context()
+    page = context.new_page()
+    requests: list[str] = []
+    page.on("request", lambda r: requests.append(r.url))
+    failed: list[str] = []
+    page.on("requestfailed", lambda r: failed.append(r.url))
+    page.goto(f"{server.base}/docs")
+    expect(page.locator(".swagger-ui .info .title")).to_contain_text("bimanual-cmp", timeout=UI_TIMEOUT_MS)
+    expect(page.locator(".opblock-tag").first).to_be_visible(timeout=UI_TIMEOUT_MS)
+    outside = [u for u in requests if not (u.startswith(server.base) or u.startswith(("data:", "blob:")))]
+    assert outside == [], outside
+    assert failed == []
+    assert any(u.endswith("/openapi.json") for u in requests)
+    page.goto(f"{server.base}/?scene=0")
+    expect(page.locator("footer a[href='/openapi.json']")).to_be_visible()
+    context.close()
