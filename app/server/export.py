@@ -556,7 +556,8 @@ def run_figure(table: RunTable, dpi: int = 110) -> Figure:
     ax.set_ylabel("position error [mm]")
 
     ax = axes[1]
-    ax.plot(t, 1e3 * (table.col("hand_distance_m") - table.col("hand_distance_d_m")), color="C2")
+    distance_error_mm = 1e3 * (table.col("hand_distance_m") - table.col("hand_distance_d_m"))
+    ax.plot(t, distance_error_mm, color="C2", label="measured - desired")
     ax.axhline(0.0, color="0.6", lw=0.8)
     ax.set_ylabel("hands' distance\nerror [mm]")
 
