@@ -77,6 +77,13 @@ class Controller:
         self.config = config
         self._ctx = TickContext(self.reference, self._params, self._accel_state, self._table)
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow another reference from the next tick (e.g. one instant held at rest, app.server.hold)."""
+        if reference.dt_s != self.dt_s:
+            raise InputError(f"the reference's time step {reference.dt_s} s is not the controller's {self.dt_s} s")
+        self.reference = reference
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+
     def reset(self) -> None:
         """Forget the acceleration filter's state (call when the plant is reset)."""
         self._accel_state[:] = 0.0

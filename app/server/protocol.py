@@ -22,6 +22,7 @@ import numpy as np
 
 from app.control import Gains, Switches, VftTranslation
 from app.errors import InputError
+from app.server.columns import DEFAULT_DECIMATION
 from app.sim import PushProfile
 
 
@@ -85,7 +86,7 @@ class PlayTrajectory:
 class StartRecording:
     """Start a run log. Refused (with a result) while another recording is open."""
 
-    decimation: int = 10
+    decimation: int = DEFAULT_DECIMATION
     note: str = ""
 
 
@@ -201,6 +202,7 @@ class Snapshot(NamedTuple):
     task_duration_s: float = 0.0
     commands_applied: int = 0
     history_joint: int = 0
+    tcp_d_m: np.ndarray | None = None  # (2, 3) the desired TCPs (the task target at traj_t_s)
 
 
 #: Keys of a loop timing summary (LoopStats.summary), in the order the API lists them.

@@ -36,6 +36,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from app.errors import InputError, StorageError, UnknownNameError
+from app.server.columns import Column
 
 RUN_ID_PATTERN = re.compile(r"^run-\d{8}-\d{6}-[0-9a-f]{6}$")
 FLUSH_S = 0.25
@@ -276,7 +277,7 @@ def _check_meta(run_id: str, meta: Any) -> str | None:
     for key, allowed in types.items():
         if key in meta and (isinstance(meta[key], bool) or not isinstance(meta[key], allowed)):
             return f"field {key!r} has the wrong type"
-    if "columns" in meta and not all(isinstance(c, str) for c in meta["columns"]):
+    if "columns" in meta and not all(_is_column(c) for c in meta["columns"]):
         return "field 'columns' has the wrong type"
     return None
 
@@ -284,6 +285,13 @@ def _check_meta(run_id: str, meta: Any) -> str | None:
 #: Spaces kept at the end of a metadata file, so that its final version can be written over it in
 #: place when the disk is full (JSON ignores trailing whitespace).
 META_RESERVE_BYTES = 1024
+
+
+def _is_column(c: Any) -> bool:
+    """A column entry: {name, unit, description} strings, or a bare name (logs written before units)."""
+    if isinstance(c, str):
+        return True
+    return isinstance(c, dict) and all(isinstance(c.get(k), str) for k in ("name", "unit", "description"))
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
@@ -315,7 +323,7 @@ class RunRecorder:
 
     Args:
         store: the runs folder.
-        columns: the CSV header.
+        columns: the CSV columns (app.server.columns.Column): the header, and ``columns`` in the metadata.
         meta: extra metadata (note, load, model hash).
         decimation: every how many ticks the loop appends a row (only recorded here).
         limits: size and duration caps, free space needed to start.
@@ -328,7 +336,7 @@ class RunRecorder:
     def __init__(
         self,
         store: RunStore,
-        columns: Sequence[str],
+        columns: Sequence[Column],
         meta: dict[str, Any],
         decimation: int = 1,
         limits: RunLimits | None = None,
@@ -344,7 +352,7 @@ class RunRecorder:
                 f"{self.limits.min_free_bytes / MIB:.0f} MiB"
             )
         self.run_id = new_run_id()
-        self.columns = tuple(columns)
+        self.columns = tuple(c.name for c in columns)
         self.decimation = decimation
         self.rows_written = 0
         self.bytes_written = 0
@@ -362,7 +370,7 @@ class RunRecorder:
             "started_utc": utc_now(),
             "stopped_utc": None,
             "decimation": decimation,
-            "columns": list(self.columns),
+            "columns": [c.as_dict() for c in columns],
             "rows": 0,
             "dropped_rows": 0,
             "bytes": 0,

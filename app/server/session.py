@@ -18,10 +18,12 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
+import mujoco
 import numpy as np
 
 from app.cmp import CMP
 from app.control import (
+    VFT_TRANSLATIONS,
     Controller,
     ControllerConfig,
     Reference,
@@ -29,8 +31,11 @@ from app.control import (
     safety_torque,
 )
 from app.errors import BimanualCmpError, DivergenceError, InputError, StorageError
-from app.kinematics import absolute_position, absolute_rotation
+from app.kinematics import ArmKinematics, absolute_position, absolute_rotation, tcp_targets
 from app.robot import ARMS, Robot, check_arm
+from app.server import events as event_text
+from app.server.columns import GAIN_NAMES, RunLayout
+from app.server.hold import held_reference
 from app.server.protocol import (
     Command,
     CommandResult,
@@ -66,6 +71,7 @@ MAX_LAG_S = 0.25  # beyond this the loop stops trying to catch up and re-anchors
 #: Events and command results kept for readers (each numbered, so none is missed while it is kept).
 EVENTS_KEPT = 1000
 RESULTS_KEPT = 1000
+
 
 log = logging.getLogger(__name__)
 
@@ -165,19 +171,9 @@ class LoopStats:
         }
 
 
-LOG_COLUMNS_PER_JOINT = ("q", "q_d", "tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u", "tau_measured")
-
-
 def log_columns(robot: Robot) -> list[str]:
-    cols = ["t_s", "traj_t_s"]
-    for prefix in LOG_COLUMNS_PER_JOINT:
-        cols += [f"{prefix}[{name}]" for name in robot.joint_names]
-    for kind in ("applied_n", "estimated_n"):
-        cols += [f"{kind}[{arm}].{ax}" for arm in ARMS for ax in "xyz"]
-    cols += [f"e_abs.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
-    cols += [f"e_rel.{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
-    cols += ["tau_rec_on", "tau_biman_on", "tau_vft_on"]
-    return cols
+    """The CSV header of this robot's run logs (the table is app.server.columns)."""
+    return RunLayout(robot.joint_names).names
 
 
 class LiveSession:
@@ -216,6 +212,7 @@ class LiveSession:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._handles: dict[tuple[str, str], np.ndarray] = {}
+        self._drag_peak_n: dict[tuple[str, str], float] = {}  # the largest force of each drag in progress
         self._forces_on = False
         self._scripted: tuple[PushProfile, float] | None = None  # (profile, start in sim time)
         self._paused = False
@@ -226,6 +223,9 @@ class LiveSession:
         self._recorder: RunRecorder | None = None
         self._closing: list[RunRecorder] = []  # stopped recorders whose writers still finish
         self._record_tick = 0
+        self._layout = RunLayout(robot.joint_names)
+        self._log_kin = ArmKinematics(robot)
+        self._episode = 0  # +1 at every reset
         self.stats = LoopStats()
         self.events = EventLog()
         self.results = ResultLog()
@@ -291,11 +291,17 @@ class LiveSession:
 
     def warm_up(self) -> None:
         """Run two ticks and reset, so the first real tick pays no one-off cost (numba loads or compiles
-        its kernels here: seconds on a machine with an empty cache). Nothing of it stays visible."""
+        its kernels here: seconds on a machine with an empty cache), once more with the trajectory held
+        (its short reference costs another compilation, ~1 s). Nothing of it stays visible."""
         self.tick()
         self.tick()
+        self._playing = False
+        self._hold_or_play()
+        self.tick()
+        self._playing = True
         self._reset()
         self._tick = 0
+        self._episode = 0
         self.events.clear()
         with self._lock:
             for series in self._history.values():
@@ -372,7 +378,7 @@ class LiveSession:
 
     def _step_once(self) -> None:
         robot, meas = self.robot, self._meas
-        terms = self.controller.step(self._traj_t, meas.q, meas.qd, meas.tau_measured)
+        terms = self.controller.step(self._traj_t if self._playing else 0.0, meas.q, meas.qd, meas.tau_measured)
         tau_u = terms.tau_u
         if self._safety_stop:
             tau_u = safety_torque(robot, self._pin_data, meas.q, meas.qd, terms.tau_rec)
@@ -408,24 +414,37 @@ class LiveSession:
             self._applied = seq
 
     def _apply(self, seq: int, cmd: Command) -> None:
+        before = self.controller.config
         if isinstance(cmd, SetSwitches):
-            self.controller.set_config(replace(self.controller.config, switches=cmd.switches))
+            self.controller.set_config(replace(before, switches=cmd.switches))
+            if cmd.switches != before.switches:
+                self.event("switch", event_text.switches_message(before.switches, cmd.switches))
         elif isinstance(cmd, SetGains):
-            self.controller.set_config(replace(self.controller.config, gains=cmd.gains))
+            self.controller.set_config(replace(before, gains=cmd.gains))
+            if cmd.gains != before.gains:
+                self.event("gains", event_text.gains_message(before.gains, cmd.gains))
         elif isinstance(cmd, SetTranslation):
-            config = replace(self.controller.config, vft_translation=cmd.vft_translation)
-            self.controller.set_config(config)  # ControllerConfig refuses an unknown name
+            self.controller.set_config(replace(before, vft_translation=cmd.vft_translation))  # refuses unknown names
+            if cmd.vft_translation != before.vft_translation:
+                self.event("translation", event_text.translation_message(before.vft_translation, cmd.vft_translation))
         elif isinstance(cmd, SetHandleForce):
             arm = check_arm(cmd.arm)
             if cmd.force_n is None:
-                self._handles.pop((cmd.client, arm), None)
+                self._end_drag((cmd.client, arm))
             else:
-                self._handles[(cmd.client, arm)] = clamp_force(np.array(cmd.force_n), MAX_HANDLE_FORCE_N)
+                force = clamp_force(np.array(cmd.force_n), MAX_HANDLE_FORCE_N)
+                key: tuple[str, str] = (cmd.client, arm)
+                if key not in self._handles:
+                    self.event("drag", event_text.drag_message(arm, True))
+                self._handles[key] = force
+                self._drag_peak_n[key] = max(self._drag_peak_n.get(key, 0.0), float(np.linalg.norm(force)))
         elif isinstance(cmd, ReleaseClient):
             for key in [k for k in self._handles if k[0] == cmd.client]:
-                del self._handles[key]
+                self._end_drag(key)
         elif isinstance(cmd, ScriptedPush):
             self._scripted = (cmd.push, self.plant.t_s)
+            p = cmd.push
+            self.event("push", event_text.push_message(p.arm, p.unit(), p.peak_n, p.start_s, p.duration_s))
         elif isinstance(cmd, Pause):
             self._paused = cmd.paused
         elif isinstance(cmd, Reset):
@@ -433,6 +452,7 @@ class LiveSession:
             self.event("reset", "reset to the start of the task")
         elif isinstance(cmd, PlayTrajectory):
             self._playing = cmd.playing
+            self._hold_or_play()
         elif isinstance(cmd, SetHistoryJoint):
             if not (isinstance(cmd.joint, int) and 0 <= cmd.joint < self.robot.n_q):
                 raise InputError(f"joint index must be in [0, {self.robot.n_q}), got {cmd.joint!r}")
@@ -450,8 +470,13 @@ class LiveSession:
         try:
             rec = RunRecorder(
                 self.runs,
-                log_columns(self.robot),
-                {"note": cmd.note, "load_kg": self.cmp.load_kg, "model_hash": self.robot.model_hash},
+                self._layout.columns,
+                {
+                    "note": cmd.note,
+                    "load_kg": self.cmp.load_kg,
+                    "model_hash": self.robot.model_hash,
+                    "dt_s": self.plant.dt_s,
+                },
                 cmd.decimation,
                 self.limits,
             )
@@ -492,13 +517,28 @@ class LiveSession:
         if self._closing and self._tick % 100 == 0:
             self._closing = [r for r in self._closing if not r.done]
 
+    def _end_drag(self, key: tuple[str, str]) -> None:
+        if self._handles.pop(key, None) is not None:
+            self.event("drag", event_text.drag_message(key[1], False, self._drag_peak_n.pop(key, None)))
+
     def _reset(self) -> None:
+        self._episode += 1
         self._handles.clear()
+        self._drag_peak_n.clear()
         self._scripted = None
         self._safety_stop = False
         self._traj_t = 0.0
         self._meas = self.plant.reset(self.reference.q_d[0])
         self.controller.reset()
+        self._hold_or_play()
+
+    def _hold_or_play(self) -> None:
+        """Give the controller the task's reference, or, while the trajectory is stopped, the current
+        instant held at rest (app.server.hold: without it the instant's desired velocity leaves an error)."""
+        if self._playing:
+            self.controller.set_reference(self.reference)
+        else:
+            self.controller.set_reference(held_reference(self.reference, self.reference.row(self._traj_t)))
 
     def _apply_forces(self) -> None:
         t = self.plant.t_s
@@ -530,27 +570,48 @@ class LiveSession:
         self._record_tick += 1
         if (self._record_tick - 1) % rec.decimation:
             return
-        sw = self.controller.config.switches
-        row = np.concatenate(
-            (
-                [self.plant.t_s, self._traj_t],
-                self._meas.q,
-                terms.q_d,
-                terms.tau_rec,
-                terms.tau_biman,
-                terms.tau_vft,
-                terms.tau_ff,
-                terms.tau_u,
-                self._meas.tau_measured,
-                self.plant.push_force_n("left"),
-                self.plant.push_force_n("right"),
-                terms.wrench_est[0, :3],
-                terms.wrench_est[1, :3],
-                terms.e_task,
-                [float(sw.tau_rec), float(sw.tau_biman), float(sw.tau_vft)],
-            )
-        )
-        rec.append(row)
+        config, meas = self.controller.config, self._meas
+        # the TCPs at the logged q (MuJoCo's site poses after mj_step still belong to the previous state)
+        states = self._log_kin.tcp_states(meas.q, check=False)
+        tcp = np.array([st.p for st in states])
+        tcp_quat = np.zeros((2, 4))
+        for i, st in enumerate(states):
+            mujoco.mju_mat2Quat(tcp_quat[i], st.R.ravel())
+        k = self.reference.row(self._traj_t)
+        tcp_d = np.array(tcp_targets(self.reference.target(k)))
+        dragged = {a for (_, a) in self._handles}
+        scripted = self._scripted
+        t_applied = self.plant.t_s - self.plant.dt_s  # this row's forces were set at the start of its step
+        acting = scripted is not None and scripted[0].magnitude_n(t_applied - scripted[1]) > 0.0
+        pushed = scripted[0].arm if scripted is not None and acting else None
+        values = {
+            "t_s": (self._record_tick - 1) * self.plant.dt_s,
+            "episode": self._episode,
+            "episode_t_s": self.plant.t_s,
+            "traj_t_s": self._traj_t,
+            "q": meas.q,
+            "qd": meas.qd,
+            "q_d": terms.q_d,
+            "qd_d": self.reference.qd_d[k],
+            "tau_measured": meas.tau_measured,
+            "tcp": tcp,
+            "tcp_quat": tcp_quat,
+            "tcp_d": tcp_d,
+            "hand_distance_m": np.linalg.norm(tcp[1] - tcp[0]),
+            "hand_distance_d_m": np.linalg.norm(tcp_d[1] - tcp_d[0]),
+            "applied_n": [self.plant.push_force_n(a) for a in ARMS],
+            "estimated_n": terms.wrench_est[:, :3],
+            "drag_on": [a in dragged for a in ARMS],
+            "push_on": [a == pushed for a in ARMS],
+            "e_abs": terms.e_task[0:6],
+            "e_rel": terms.e_task[6:12],
+            "switch": list(config.switches),
+            "vft_translation": VFT_TRANSLATIONS.index(config.vft_translation),
+            "safety_stop": self._safety_stop,
+            "playing": self._playing,
+            "gain": [getattr(config.gains, name) for name in GAIN_NAMES],
+        } | {name: getattr(terms, name) for name in ("tau_rec", "tau_biman", "tau_vft", "tau_ff", "tau_u")}
+        rec.append(self._layout.row(values))
 
     def _publish(self, force: bool) -> None:
         if self._tick % HISTORY_EVERY_TICKS == 0 and self._last_terms is not None:
@@ -606,6 +667,7 @@ class LiveSession:
             task_duration_s=self.reference.duration_s,
             commands_applied=self._applied,
             history_joint=self._history_joint,
+            tcp_d_m=np.array(tcp_targets(self.reference.target(k))),
         )
 
     def metrics(self) -> dict[str, Any]:

@@ -20,6 +20,7 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from app import __version__
 from app.errors import BimanualCmpError
@@ -32,6 +33,8 @@ from app.server.security import MAX_BODY_BYTES, AccessGuard, AccessPolicy, BodyS
 from app.server.state import ServerState
 
 log = logging.getLogger(__name__)
+#: Where the docs page's own assets (Swagger UI) are served.
+DOCS_ASSETS_PATH = "/static-docs"
 
 
 def create_app(state: ServerState, static_dir: Path, policy: AccessPolicy | None = None) -> FastAPI:
@@ -41,12 +44,15 @@ def create_app(state: ServerState, static_dir: Path, policy: AccessPolicy | None
         policy: who may use it (Host, Origin, token; see app.server.security). None: no checks (in-process
             tests only; ``serve`` always passes one).
     """
-    app = FastAPI(
+    # the docs page's Swagger UI assets come from the fastapi-offline package, served here (no CDN)
+    app = FastAPIOffline(
         title="bimanual-cmp live demo",
         version=__version__,
         description="Two simulated KUKA LWR-4 arms under a bimanual Compliant-Movement-Primitive controller.",
         docs_url="/docs",
         redoc_url=None,
+        static_url=DOCS_ASSETS_PATH,
+        swagger_ui_parameters={"validatorUrl": None},  # Swagger UI's default validator is a web service
     )
     app.state.server = state
     app.state.cmp_cache = CMPCache()

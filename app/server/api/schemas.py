@@ -19,11 +19,13 @@ from pydantic import (
     StrictInt,
     StrictStr,
     create_model,
+    field_validator,
     model_validator,
 )
 
 from app.control import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS, Gains, VftTranslation
 from app.robot import ARMS
+from app.server.columns import DEFAULT_DECIMATION
 from app.server.runlog import RUN_ID_PATTERN
 from app.server.security import MAX_BODY_BYTES
 from app.sim import PushProfile
@@ -209,6 +211,7 @@ class MetricsResponse(BaseModel):
     playing: bool
     recording: str | None
     switches: SwitchesModel
+    variant: str | None = Field(None, description="the paper's variant the switches form (none: custom switches)")
     loop: LoopSummary
     events: list[SessionEvent]
 
@@ -423,6 +426,16 @@ class RunSummary(BaseModel):
     load_kg: float | None = None
     model_hash: str | None = None
     csv_url: str = ""
+    mcap_url: str = Field("", description="the run as MCAP, for Foxglove")
+    figure_url: str = Field("", description="a PNG figure of the run")
+
+
+class ColumnInfo(BaseModel):
+    """One CSV column of a run log (app.server.columns)."""
+
+    name: str
+    unit: str = Field(description='SI unit; "1" for flags, counts and ratios; "" if the log predates units')
+    description: str
 
 
 class RunMeta(RunSummary):
@@ -430,7 +443,15 @@ class RunMeta(RunSummary):
 
     model_config = ConfigDict(extra="allow")
 
-    columns: list[str] = Field(default_factory=list)
+    columns: list[ColumnInfo] = Field(default_factory=list, description="every CSV column, in order")
+
+    @field_validator("columns", mode="before")
+    @classmethod
+    def bare_names(cls, value: Any) -> Any:
+        """Logs written before columns had units list bare names."""
+        if isinstance(value, list):
+            return [{"name": c, "unit": "", "description": ""} if isinstance(c, str) else c for c in value]
+        return value
 
 
 class BrokenRunFile(BaseModel):
@@ -451,7 +472,7 @@ class RunListResponse(BaseModel):
 class RecordingRequest(RequestModel):
     """Start logging every ``decimation``-th tick. One recording at a time: 409 while one is open."""
 
-    decimation: StrictInt = Field(default=10, ge=1, le=1000)
+    decimation: StrictInt = Field(default=DEFAULT_DECIMATION, ge=1, le=1000)
     note: StrictStr = Field(default="", max_length=200)
 
 
