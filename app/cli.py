@@ -1,4 +1,4 @@
-"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve."""
+"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve, sweep."""
 
 from __future__ import annotations
 
@@ -57,6 +57,16 @@ def direction(text: str) -> tuple[float, float, float]:
     if x == y == z == 0.0:
         raise argparse.ArgumentTypeError("the push direction must not be zero")
     return (x, y, z)
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
 
 
 def port(text: str) -> int:
@@ -214,15 +224,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
     p.add_argument("--server", action="store_true", help="load-test a live server instead (loopback only)")
+    p.add_argument("--sweep", action="store_true", help="time the sweep engines instead: cases/s on 1 and 2 workers")
+    p.add_argument("--cases", type=positive_int, default=64, help="with --sweep: cases timed per run (default 64)")
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
+    p.add_argument(
+        "--browsers", type=int, default=0, help="with --server: headless Chromium pages showing the scene (default 0)"
+    )
 
-    p = sub.add_parser("serve", help="the live demo")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=port, default=8000)
-    p.add_argument("--viser-port", type=port, default=8080)
-    p.add_argument("--data", default=None)
+    from app.sweep.engines import ENGINES
+
+    p = sub.add_parser("sweep", help="a grid of experiments from a TOML spec, on a process pool or Dask; resumable")
+    p.add_argument("spec", help="the spec (TOML; see README), or builtin:NAME, e.g. builtin:table_grid")
+    p.add_argument("--out", required=True, help="results folder; run again into it to resume")
+    p.add_argument("--engine", choices=ENGINES, default="local", help="local process pool (default) or Dask")
+    p.add_argument("--workers", type=positive_int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, help="with --engine dask: an existing scheduler, tcp://host:8786")
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    add_serve_parser(sub)
+    return parser
+
+
+# -- serve -----------------------------------------------------------------------------------------
+def bind_host(text: str) -> str:
+    """argparse type: an address to bind (a name or an IP literal, no port or scheme)."""
+    if not text or any(c in text for c in "/ @?#") or len(text) > 253:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a host name or address")
+    return text
+
+
+def allowed_host(text: str) -> str:
+    """argparse type: a host name the Host header may carry."""
+    name = bind_host(text).lower()
+    if name in ("*", "0.0.0.0", "::"):
+        raise argparse.ArgumentTypeError(f"{text!r}: name each host; wildcards are not allowed")
+    return name
+
+
+def token_text(text: str) -> str:
+    """argparse type: a token of at least 8 printable characters without spaces."""
+    if len(text) < 8 or not text.isprintable() or any(c.isspace() for c in text) or ";" in text:
+        raise argparse.ArgumentTypeError("the token must be at least 8 printable characters without spaces or ';'")
+    return text
+
+
+def add_serve_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from app.server.runlog import MIB, RunLimits
+    from app.server.security import TOKEN_ENV
+
+    d = RunLimits()
+    p = sub.add_parser(
+        "serve",
+        help="the live demo",
+        description="The live demo: landing page, API and 3D scene (under /scene), all on --port.",
+    )
+    p.add_argument("--host", type=bind_host, default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=port, default=8000, help="the one port a browser uses (default 8000)")
+    p.add_argument(
+        "--viser-port", type=port, default=8080, help="internal port of the scene server, on 127.0.0.1 (default 8080)"
+    )
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
     p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
     p.add_argument(
         "--load",
@@ -230,7 +294,36 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_LOAD_KG,
         help=f"load per arm [kg] (default {DEFAULT_LOAD_KG:g}); generalized by GPR if not learned (learn --loads)",
     )
-    return parser
+    p.add_argument(
+        "--token",
+        type=token_text,
+        default=None,
+        help=f"token every request needs (default ${TOKEN_ENV}; generated when --host is not loopback)",
+    )
+    p.add_argument(
+        "--allow-host",
+        type=allowed_host,
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a further name the Host header may carry (repeatable)",
+    )
+    p.add_argument(
+        "--run-max-mb", type=positive_float, default=d.max_bytes / MIB, help="a recording ends at this size [MiB]"
+    )
+    p.add_argument(
+        "--run-max-s", type=positive_float, default=d.max_duration_s, help="a recording ends after this long [s]"
+    )
+    p.add_argument(
+        "--run-min-free-mb",
+        type=nonnegative_float,
+        default=d.min_free_bytes / MIB,
+        help="a recording needs this much free space to start [MiB]",
+    )
+    p.add_argument("--runs-keep", type=positive_int, default=d.keep_runs, help="keep at most this many runs")
+    p.add_argument(
+        "--runs-keep-mb", type=positive_float, default=d.keep_bytes / MIB, help="keep at most this much of runs [MiB]"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -264,6 +357,19 @@ def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
         return PushProfile(args.push_arm, args.push_dir, args.push_peak, args.push_start, args.push_duration)
     except BimanualCmpError as exc:
         parser.error(str(exc))
+
+
+def check_output_folder(out: str, parser: argparse.ArgumentParser) -> None:
+    """--out must be a folder this user can write (created if missing); exit 2 with a message if not."""
+    from pathlib import Path
+
+    from app.cmp.store import writable_folder
+    from app.errors import StorageError
+
+    try:
+        writable_folder(Path(out), "output folder")
+    except StorageError as exc:
+        parser.error(f"--out {out}: {exc}")
 
 
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -331,16 +437,8 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
+    check_output_folder(args.out, parser)
     sensor, rate_hz = realism_from_args(args, parser)
-    from pathlib import Path
-
-    from app.cmp.store import writable_folder
-    from app.errors import StorageError
-
-    try:
-        writable_folder(Path(args.out), "output folder")
-    except StorageError as exc:
-        parser.error(f"--out {args.out}: {exc}")
     paths = write_table(args.out, push, args.load, args.data, config, args.redundant, sensor, rate_hz)
     if args.grid:
         from app.grid import run_grid
@@ -356,14 +454,21 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
+    if args.sweep:
+        from app.sweep.bench import run_sweep_bench
+
+        print_result(run_sweep_bench(args.cases), args.json)
+        return 0
     if args.server:
-        from app.loadtest import MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
+        from app.loadtest import MAX_BROWSERS, MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
 
         if not 1 <= args.clients <= MAX_CLIENTS:
             parser.error(f"--clients must be in [1, {MAX_CLIENTS}]")
         if args.rate > MAX_RATE_HZ or not 5.0 <= args.seconds <= MAX_SECONDS:
             parser.error(f"--rate must be at most {MAX_RATE_HZ:g} and --seconds in [5, {MAX_SECONDS:g}]")
-        print_result(run_server_bench(args.clients, args.rate, args.seconds), args.json)
+        if not 0 <= args.browsers <= MAX_BROWSERS:
+            parser.error(f"--browsers must be in [0, {MAX_BROWSERS}]")
+        print_result(run_server_bench(args.clients, args.rate, args.seconds, browsers=args.browsers), args.json)
         return 0
     if not 100 <= args.ticks <= 1_000_000:
         parser.error("--ticks must be in [100, 1000000]")
@@ -372,11 +477,49 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from app.server import serve
+    from app.server.app import ServeOptions, serve
+    from app.server.runlog import MIB, RunLimits
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")
-    return serve(args.host, args.port, args.viser_port, args.data, args.redundant, args.load)
+    limits = RunLimits(
+        max_bytes=int(args.run_max_mb * MIB),
+        max_duration_s=args.run_max_s,
+        min_free_bytes=int(args.run_min_free_mb * MIB),
+        keep_runs=args.runs_keep,
+        keep_bytes=int(args.runs_keep_mb * MIB),
+    )
+    options = ServeOptions(
+        host=args.host,
+        port=args.port,
+        viser_port=args.viser_port,
+        data=args.data,
+        redundant=args.redundant,
+        token=args.token,
+        allow_hosts=tuple(args.allow_host),
+        limits=limits,
+        load_kg=args.load,
+    )
+    return serve(options)
+
+
+def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.sweep.run import run_sweep
+    from app.sweep.spec import load_spec
+
+    if args.scheduler is not None and args.engine != "dask":
+        parser.error("--scheduler needs --engine dask")
+    if args.scheduler is not None and args.workers is not None:
+        parser.error("--workers sizes a LocalCluster; the cluster at --scheduler has its own workers")
+    spec = load_spec(args.spec)
+    check_output_folder(args.out, parser)
+    try:
+        result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished cases are kept in {args.out}; run again to resume", file=sys.stderr)
+        return 130
+    print_result(result, args.json)
+    return 0
 
 
 COMMANDS = {
@@ -385,4 +528,5 @@ COMMANDS = {
     "table": cmd_table,
     "bench": cmd_bench,
     "serve": cmd_serve,
+    "sweep": cmd_sweep,
 }

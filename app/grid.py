@@ -20,36 +20,27 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from app.control import VFT_TRANSLATIONS, ControllerConfig, reference_from_cmp
+from app.control import VARIANTS, VFT_TRANSLATIONS, ControllerConfig, reference_from_cmp
 from app.experiment import Episode, metrics, run_episode
 from app.learning import load_or_learn
 from app.robot import ARMS
 from app.sim import PushProfile
+from app.sweep.spec import load_spec
 
-#: The six axes, the eight cube diagonals and the four horizontal diagonals (normalised by PushProfile).
-DIRECTIONS: tuple[tuple[float, float, float], ...] = (
-    (1.0, 0.0, 0.0),
-    (-1.0, 0.0, 0.0),
-    (0.0, 1.0, 0.0),
-    (0.0, -1.0, 0.0),
-    (0.0, 0.0, 1.0),
-    (0.0, 0.0, -1.0),
-    *((x, y, z) for x in (1.0, -1.0) for y in (1.0, -1.0) for z in (1.0, -1.0)),
-    (1.0, 1.0, 0.0),
-    (1.0, -1.0, 0.0),
-    (-1.0, 1.0, 0.0),
-    (-1.0, -1.0, 0.0),
-)
-#: A push of the paper's size and one at the live demo's clamp.
-MAGNITUDES_N = (20.0, 60.0)
-#: Variants that copy no force: run once per push, whatever the translation.
-BASELINE_VARIANTS = ("rec", "biman")
-TRANSLATED_VARIANTS = ("vft", "entire")
+#: The grid's pushes and variants: the built-in sweep spec app/specs/table_grid.toml (also runnable alone,
+#: ``python -m app sweep builtin:table_grid``). The grid itself runs the variants that copy no force once per
+#: push rather than once per translation.
+GRID_SPEC = load_spec("builtin:table_grid")
+DIRECTIONS: tuple[tuple[float, float, float], ...] = tuple(tuple(d) for d in GRID_SPEC.values("push_dir"))
+MAGNITUDES_N: tuple[float, ...] = GRID_SPEC.values("push_peak")
+(PUSH_START_S,), (PUSH_DURATION_S,) = GRID_SPEC.values("push_start"), GRID_SPEC.values("push_duration")
+EPISODE_S = PUSH_START_S + PUSH_DURATION_S + float(GRID_SPEC.tail_s or 0.0)
+#: Variants that copy no force (run once per push, whatever the translation), and those that do.
+BASELINE_VARIANTS = tuple(v for v in GRID_SPEC.values("variant") if not VARIANTS[v].tau_vft)
+TRANSLATED_VARIANTS = tuple(v for v in GRID_SPEC.values("variant") if VARIANTS[v].tau_vft)
+GRID_TRANSLATIONS: tuple[str, ...] = GRID_SPEC.values("vft_translation")
 #: The translation column of the baseline rows.
 NO_TRANSLATION = "-"
-PUSH_START_S, PUSH_DURATION_S = 2.0, 3.0
-#: Two seconds after the bump, so a loop that goes unstable late is caught too.
-EPISODE_S = PUSH_START_S + PUSH_DURATION_S + 2.0
 #: The metrics kept per run (grid.csv's columns after the push's).
 METRIC_KEYS = (
     "abs_error_m",
@@ -69,7 +60,7 @@ Job = tuple[str, str, str, tuple[float, float, float], float]
 _WORKER: dict[str, Any] = {}
 
 
-def grid_jobs(translations: Iterable[str] = VFT_TRANSLATIONS) -> list[Job]:
+def grid_jobs(translations: Iterable[str] = GRID_TRANSLATIONS) -> list[Job]:
     """(translation, variant, arm, direction, peak) of every run: the baselines once per push."""
     variants = [(NO_TRANSLATION, v) for v in BASELINE_VARIANTS]
     variants += list(itertools.product(translations, TRANSLATED_VARIANTS))

@@ -2,23 +2,35 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
+import json
 import os
 import signal
 import subprocess
+import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from serving import serve_command
 
-from app.errors import DivergenceError
+from app.cmp.store import cmp_filename
+from app.errors import DivergenceError, StorageError, UnknownNameError
 from app.loadtest import free_port
-from app.server.runlog import RunStore
-from app.server.session import LiveSession, SetHandleForce, log_columns
+from app.robot import Robot
+from app.server import STATIC_DIR
+from app.server.api import create_app
+from app.server.protocol import SetHandleForce, StartRecording, StopRecording
+from app.server.remote import HUNG_S, SessionProcess
+from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
+from app.server.session import LiveSession, log_columns
 from app.server.state import ServerState
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,7 +57,7 @@ def test_a_diverging_simulation_is_caught_reset_and_logged(session: LiveSession,
 
     monkeypatch.setattr(session.plant, "step", failing_step)
     session.tick()
-    assert any(e["kind"] == "divergence" for e in session.events)
+    assert any(e.kind == "divergence" for e in session.events_after(0))
     assert session.plant.t_s == 0.0  # reset to the start of the task
     np.testing.assert_allclose(session.plant.measure().q, session.reference.q_d[0], atol=1e-12)
     assert session.snapshot().sim_t_s == 0.0  # and the readers see it at once
@@ -59,8 +71,8 @@ def test_bad_commands_are_reported_and_the_loop_goes_on(session: LiveSession) ->
     session.submit(SetHandleForce("c", "middle", (1.0, 0.0, 0.0)))
     for _ in range(5):
         session.tick()
-    errors = [e for e in session.events if e["kind"] == "command_error"]
-    assert len(errors) == 2 and "finite" in errors[0]["message"] and "arm" in errors[1]["message"]
+    errors = [e for e in session.events_after(0) if e.kind == "command_error"]
+    assert len(errors) == 2 and "finite" in errors[0].message and "arm" in errors[1].message
     assert not session.plant.push_force_n("left").any()
     session.submit(SetHandleForce("c", "left", (1e6, 0.0, 0.0)))  # huge: clamped, not refused
     session.tick()
@@ -75,21 +87,19 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
     session.start()
     time.sleep(0.2)
     tcp = session.snapshot().tcp_m[0]
-    scene._on_handle_update(11, "left", tcp + np.array([0.0, 0.1, 0.0]))
+    scene.handles.on_update(11, "left", tcp + np.array([0.0, 0.1, 0.0]))
     deadline = time.monotonic() + 1.0
     while not session.snapshot().applied_n[0].any() and time.monotonic() < deadline:
         time.sleep(0.002)
     assert np.linalg.norm(session.snapshot().applied_n[0]) > 5.0
     t0 = time.monotonic()
-    scene._on_client_disconnect(11)
+    scene.handles.on_disconnect(11)
     while session.snapshot().applied_n[0].any():
         assert time.monotonic() - t0 < 0.1, "the force outlived the client by 100 ms"
         time.sleep(0.001)
 
 
 def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from app.cmp.store import cmp_filename
-
     data = tmp_path / "data"
     data.mkdir()
     short_cmp[0].save(data / cmp_filename(2.5, False))  # no learning at start-up
@@ -115,12 +125,405 @@ def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:
         if proc.poll() is None:
             proc.kill()
     store = RunStore(data / "runs")
-    runs = store.list()
+    runs, broken = store.listing()
+    assert broken == []
     assert len(runs) == 1
     rows = list(csv.reader(io.StringIO(store.complete_csv_bytes(runs[0]["run_id"]).decode())))
-    from app.robot import Robot
-
     assert rows[0] == log_columns(Robot())
     assert len(rows) - 1 >= 100  # 2 s at 100 rows/s, minus at most the last flush window
     assert all(len(r) == len(rows[0]) for r in rows)
     assert all(np.isfinite(float(v)) for v in rows[-1])
+
+
+# -- the loop process (app.server.remote) ----------------------------------------------------------
+@pytest.fixture(scope="module")
+def remote(robot: Robot, short_cmp, tmp_path_factory: pytest.TempPathFactory) -> Iterator[SessionProcess]:  # type: ignore[no-untyped-def]
+    """A supervised loop process on the short CMP (shared: it takes a few seconds to start)."""
+    data = tmp_path_factory.mktemp("remote")
+    path = data / cmp_filename(2.5, False)
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(data / "runs"))
+    proc.start()
+    yield proc
+    proc.stop()
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_300_events_from_the_loop_process_all_arrive_in_order(remote: SessionProcess) -> None:
+    """The web side used to forward events by comparing lengths of a 200-long deque: after the 200th,
+    nothing more arrived. Events are numbered now."""
+    first = remote.events.last_seq
+    for i in range(300):
+        remote.submit(SetHandleForce(f"c{i}", "middle", (1.0, 0.0, 0.0)))  # refused: one event each
+    assert wait_for(lambda: len(remote.events_after(first)) >= 300, 10.0)
+    events = remote.events_after(first)
+    assert [e.kind for e in events] == ["command_error"] * 300
+    assert [e.seq for e in events] == list(range(first + 1, first + 301))
+    assert remote.health().ready
+
+
+# -- the run-log writer: a disk that fills up or turns read-only never freezes the loop -------------
+@pytest.fixture()
+def tmpfs(tmp_path: Path) -> Iterator[Path]:
+    """A 2 MiB tmpfs (the faulty disk of the finding); skipped where mounting is not permitted."""
+    mnt = tmp_path / "tmpfs"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode(errors='replace').strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def live_on(folder: Path, robot: Robot, short_cmp, short_reference, **limits: Any) -> LiveSession:  # type: ignore[no-untyped-def]
+    runs = RunStore(folder / "runs", RunLimits(**limits))
+    return LiveSession(robot, short_cmp[0], runs, reference=short_reference, limits=runs.limits)
+
+
+def start_recording(session: LiveSession, decimation: int) -> str:
+    seq = session.submit(StartRecording(decimation, "fault test"))
+    assert wait_for(lambda: session.result(seq) is not None, 2.0)
+    result = session.result(seq)
+    assert result is not None and result.ok, result
+    run_id = result.run_id
+    assert run_id is not None
+    if session.running:  # the snapshot (published every 16 ticks) shows it a moment after the answer
+        assert wait_for(lambda: session.snapshot().recording == run_id, 2.0)
+    return run_id
+
+
+def test_a_full_disk_ends_the_recording_with_truthful_metadata_and_the_loop_goes_on(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=1)  # about 1.2 MB/s: the 2 MiB fill in ~2 s
+        ages = []
+        deadline = time.monotonic() + 15.0
+        while session.snapshot().recording == run_id and time.monotonic() < deadline:
+            ages.append(session.health().last_tick_age_s or 0.0)
+            time.sleep(0.02)
+        assert session.snapshot().recording is None, "the recording did not end on a full disk"
+        assert max(ages) < 0.5 and session.health().ready  # the loop never stalled
+        ticks = session.stats.ticks
+        time.sleep(0.3)
+        assert session.stats.ticks - ticks > 100  # and it goes on
+        events = [e for e in session.events_after(0) if e.kind == "recording_error"]
+        assert events and run_id in events[-1].message and "No space" in events[-1].message
+        meta = json.loads((tmpfs / "runs" / f"{run_id}.json").read_text())
+        data = (tmpfs / "runs" / f"{run_id}.csv").read_bytes()
+        assert meta["status"] == "error" and "No space" in meta["error"] and meta["stopped_utc"]
+        assert meta["rows"] == data.count(b"\n") - 1 > 100  # what the file holds, not what was queued
+        assert meta["dropped_rows"] >= 0 and meta["bytes"] == data.rfind(b"\n") + 1
+    finally:
+        session.stop()
+
+
+def test_a_disk_filled_by_someone_else_ends_the_recording_within_a_second(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=10)
+        time.sleep(0.5)
+        with (tmpfs / "filler").open("wb", buffering=0) as filler, contextlib.suppress(OSError):
+            for _ in range(4096):  # at most 4 GiB; the 2 MiB tmpfs is full long before
+                filler.write(b"x" * 1024)
+        t0 = time.monotonic()
+        assert wait_for(lambda: session.snapshot().recording is None, 3.0)
+        assert time.monotonic() - t0 < 1.0 + 0.1  # + one snapshot period and the polling
+        errors = [e for e in session.events_after(0) if e.kind == "recording_error"]
+        assert errors and run_id in errors[-1].message
+        assert session.health().ready
+        meta = json.loads((tmpfs / "runs" / f"{run_id}.json").read_text())
+        assert meta["status"] == "error" and meta["stopped_utc"]  # written over itself in place
+    finally:
+        session.stop()
+
+
+def test_a_read_only_folder_refuses_to_start_a_recording(
+    tmpfs: Path, robot: Robot, short_cmp, short_reference  # type: ignore[no-untyped-def]
+) -> None:
+    session = live_on(tmpfs, robot, short_cmp, short_reference, min_free_bytes=0)
+    subprocess.run(["mount", "-o", "remount,ro", str(tmpfs)], check=True)
+    seq = session.submit(StartRecording(10, "on a read-only folder"))
+    session.tick()
+    refused = session.result(seq)
+    assert refused is not None and not refused.ok and refused.reason == "storage"
+    assert "Read-only" in refused.detail and str(tmpfs) not in refused.detail  # no server paths
+    assert session.snapshot().recording is None
+    session.tick()  # and the loop goes on
+    assert any(e.kind == "recording_error" for e in session.events_after(0))
+
+
+CAPS = [({"max_bytes": 60_000}, "size cap"), ({"max_duration_s": 0.5}, "duration cap")]
+
+
+@pytest.mark.parametrize(("limits", "ended"), CAPS)
+def test_a_recording_ends_at_its_cap(  # type: ignore[no-untyped-def]
+    tmp_path: Path, robot: Robot, short_cmp, short_reference, limits: dict[str, Any], ended: str
+) -> None:
+    session = live_on(tmp_path, robot, short_cmp, short_reference, min_free_bytes=0, **limits)
+    session.start()
+    try:
+        run_id = start_recording(session, decimation=1)
+        assert wait_for(lambda: session.snapshot().recording is None, 5.0)
+        time.sleep(0.1)
+        meta = json.loads((tmp_path / "runs" / f"{run_id}.json").read_text())
+        assert meta["status"] == "capped" and meta["ended"].startswith(ended) and meta["stopped_utc"]
+        data = (tmp_path / "runs" / f"{run_id}.csv").read_bytes()
+        assert meta["rows"] == data.count(b"\n") - 1 and meta["bytes"] == len(data)
+        if "max_bytes" in limits:
+            assert limits["max_bytes"] <= meta["bytes"] < limits["max_bytes"] + 2000  # at most one row more
+        assert any(e.kind == "recording" and ended in e.message for e in session.events_after(0))
+    finally:
+        session.stop()
+
+
+def test_too_little_free_space_refuses_to_start(tmp_path: Path, robot: Robot, short_cmp, short_reference) -> None:  # type: ignore[no-untyped-def]
+    session = live_on(tmp_path, robot, short_cmp, short_reference, min_free_bytes=1 << 60)
+    seq = session.submit(StartRecording(10))
+    session.tick()
+    result = session.result(seq)
+    assert result is not None and not result.ok and result.reason == "storage" and "free" in result.detail
+    assert session.snapshot().recording is None and not list((tmp_path / "runs").iterdir())
+
+
+def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
+    """The writer thread stalls (a hung disk): append and stop stay non-blocking, rows are dropped and counted."""
+    store = RunStore(tmp_path / "runs", RunLimits(min_free_bytes=0))
+    rec = RunRecorder(store, ["a", "b"], {}, 1, store.limits)
+    gate = threading.Event()
+    real_write = rec._csv.write
+
+    def stuck_write(text: str) -> int:
+        gate.wait(10.0)
+        return real_write(text)
+
+    rec._csv.write = stuck_write  # type: ignore[method-assign]
+    row = np.array([1.0, 2.0])
+    worst = 0.0
+    for _ in range(QUEUE_ROWS + 2000):
+        t0 = time.perf_counter()
+        rec.append(row)
+        worst = max(worst, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    rec.stop()
+    assert time.perf_counter() - t0 < 0.01 and worst < 0.01
+    gate.set()
+    meta = rec.join(10.0)
+    assert meta["dropped_rows"] >= 2000 - 1 and meta["rows"] + meta["dropped_rows"] == QUEUE_ROWS + 2000
+    assert meta["status"] == "stopped" and meta["stopped_utc"]
+
+
+# -- bad files never become 500s -------------------------------------------------------------------
+def test_broken_run_metadata_is_listed_as_broken_and_never_served(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs")
+    good = "run-20260101-000000-aaaaaa"
+    (store.folder / f"{good}.json").write_text(json.dumps({"run_id": good, "rows": 3, "columns": ["t_s"]}))
+    (store.folder / f"{good}.csv").write_text("t_s\n0\n1\n2\n")
+    broken = {
+        "run-20260101-000001-bbbbbb": '{"run_id": "run-20260101-000001-bbbbbb", "rows": "many"}',  # wrong type
+        "run-20260101-000002-cccccc": "{not json",
+        "run-20260101-000003-dddddd": '{"run_id": "run-20990101-000000-ffffff"}',  # another run's id
+        "run-20260101-000004-eeeeee": "[1, 2]",
+    }
+    for run_id, text in broken.items():
+        (store.folder / f"{run_id}.json").write_text(text)
+    runs, bad = store.listing()
+    assert [r["run_id"] for r in runs] == [good]
+    assert sorted(b.name for b in bad) == sorted(f"{r}.json" for r in broken)
+    for run_id in broken:
+        with pytest.raises(StorageError) as err:
+            store.meta(run_id)
+        assert str(tmp_path) not in str(err.value)
+    with pytest.raises(UnknownNameError) as missing:
+        store.meta("run-20260101-000009-999999")
+    assert good not in str(missing.value)  # a 404 lists no other run ids
+
+
+def test_runs_are_found_through_the_index_not_a_scan(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs")
+    for i in range(3000):
+        run_id = f"run-20260101-{i // 60:04d}{i % 60:02d}-abcdef"
+        (store.folder / f"{run_id}.json").write_text(json.dumps({"run_id": run_id, "rows": i}))
+    assert len(store.listing()[0]) == 3000
+    t0 = time.perf_counter()
+    for _ in range(40):  # the finding: 40 lookups of unknown runs took 32 s
+        with pytest.raises(UnknownNameError):
+            store.meta("run-20260101-999999-000000")
+    assert time.perf_counter() - t0 < 0.5
+    t0 = time.perf_counter()
+    store.listing()  # nothing changed: no file is parsed again
+    assert time.perf_counter() - t0 < 1.0
+
+
+def test_retention_keeps_the_newest_runs(tmp_path: Path) -> None:
+    store = RunStore(tmp_path / "runs", RunLimits(keep_runs=3, min_free_bytes=0))
+    for i in range(6):
+        run_id = f"run-20260101-00000{i}-abcdef"
+        (store.folder / f"{run_id}.json").write_text(json.dumps({"run_id": run_id}))
+        (store.folder / f"{run_id}.csv").write_text("t_s\n")
+    deleted = store.prune(keep="run-20260101-000000-abcdef")  # the oldest is the one recording
+    assert len(deleted) == 3 and "run-20260101-000000-abcdef" not in deleted
+    assert [r["run_id"] for r in store.listing()[0]] == [
+        "run-20260101-000005-abcdef",
+        "run-20260101-000004-abcdef",
+        "run-20260101-000000-abcdef",
+    ]
+    assert not (store.folder / "run-20260101-000001-abcdef.csv").exists()
+
+
+# -- supervision: a dead or stalled loop process --------------------------------------------------
+def test_a_killed_loop_process_is_restarted_and_its_recording_marked(remote: SessionProcess) -> None:
+    old_pid, restarts = remote.pid, remote.restart_count
+    assert old_pid is not None
+    seq = remote.submit(StartRecording(10, "killed"))
+    assert wait_for(lambda: remote.result(seq) is not None, 3.0)
+    result = remote.result(seq)
+    assert result is not None and result.ok and result.run_id
+    assert wait_for(lambda: remote.snapshot().recording == result.run_id, 2.0)
+    time.sleep(0.5)
+    os.kill(old_pid, signal.SIGKILL)
+    assert wait_for(lambda: not remote.health().ready, 1.0)  # health tells the truth at once
+    assert remote.health().state in ("dead", "restarting")
+    assert wait_for(lambda: remote.health().ready, 60.0), remote.health()
+    assert remote.pid != old_pid and remote.restart_count == restarts + 1
+    assert remote.snapshot().recording is None  # the new loop runs its CMP afresh
+    kinds = [e.kind for e in remote.events_after(0)]
+    assert "loop_restart" in kinds and "recording_error" in kinds
+    meta = remote.runs.meta(result.run_id)
+    assert meta["status"] == "interrupted" and meta["stopped_utc"] and "died" in meta["ended"]
+    data = remote.runs.complete_csv_bytes(result.run_id)
+    assert meta["rows"] == data.count(b"\n") - 1 > 0
+    seq = remote.submit(StartRecording(10, "after the restart"))  # and it takes commands again
+    assert wait_for(lambda: remote.result(seq) is not None, 3.0)
+    after = remote.result(seq)
+    assert after is not None and after.ok and after.run_id
+    stop = remote.submit(StopRecording(after.run_id))
+    assert wait_for(lambda: remote.result(stop) is not None, 3.0)
+
+
+def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess) -> None:
+    pid, restarts = remote.pid, remote.restart_count
+    assert pid is not None and remote.health().ready
+    os.kill(pid, signal.SIGSTOP)  # alive, but it does not tick any more
+    try:
+        assert wait_for(lambda: remote.health().state == "stalled", 1.5), remote.health()
+        health = remote.health()
+        assert not health.ready and health.reason and "not ticked" in health.reason
+        state = ServerState(data_dir=remote.runs.folder.parent, runs=remote.runs, session=remote, status="running")
+        with TestClient(create_app(state, STATIC_DIR)) as api:  # what the API says meanwhile
+            answer = api.get("/api/health").json()
+            assert not answer["ready"] and answer["status"] == "stalled" and answer["last_tick_age_s"] > 0.5
+            refused = api.get("/api/state")
+            assert refused.status_code == 503 and "not ticked" in refused.json()["detail"]
+            assert api.post("/api/control", json={"action": "pause"}).status_code == 503
+        assert wait_for(lambda: remote.restart_count == restarts + 1, HUNG_S + 5.0)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGCONT)
+    assert wait_for(lambda: remote.health().ready, 60.0)
+    assert remote.pid != pid
+
+
+def test_restarts_are_bounded(robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
+    import app.server.remote as remote_module
+
+    monkeypatch.setattr(remote_module, "MAX_RESTARTS", 1)
+    path = tmp_path / cmp_filename(2.5, False)
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(tmp_path / "runs"))
+    proc.start()
+    try:
+        first = proc.pid
+        assert first is not None
+        os.kill(first, signal.SIGKILL)
+        assert wait_for(lambda: proc.health().ready and proc.pid != first, 60.0)
+        second = proc.pid
+        assert second is not None
+        os.kill(second, signal.SIGKILL)
+        assert wait_for(lambda: proc.health().state == "failed", 5.0)
+        health = proc.health()
+        assert not health.ready and health.reason and "not restarted again" in health.reason
+        assert proc.restart_count == 1
+        assert any(e.kind == "loop_failed" for e in proc.events_after(0))
+    finally:
+        proc.stop()
+
+
+def child_pids(pid: int) -> list[int]:
+    """The processes whose parent is pid (from /proc)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                found.append(int(stat.parent.name))
+    return found
+
+
+def is_running(pid: int) -> bool:
+    """Whether pid exists and is not a zombie."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_the_loop_process_dies_with_a_killed_server_even_with_a_full_pipe(short_cmp, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    data = tmp_path / "data"
+    data.mkdir()
+    short_cmp[0].save(data / cmp_filename(2.5, False))
+    port, viser_port = free_port(), free_port()
+    proc = subprocess.Popen(
+        serve_command(port, viser_port, data), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    try:
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5.0)
+        assert wait_for(lambda: _health(client).get("ready") is True, 60.0)
+        run_id = client.post("/api/runs/start", json={"decimation": 10}).json()["run_id"]
+        loops = [p for p in child_pids(proc.pid) if "control-loop" in _cmdline(p) or _is_python(p)]
+        assert loops, "no loop process found"
+        os.kill(proc.pid, signal.SIGSTOP)  # nobody reads the loop's output pipe any more: it fills
+        time.sleep(2.0)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        assert wait_for(lambda: not any(is_running(p) for p in loops), 5.0), "the loop process outlived the server"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    meta = json.loads((data / "runs" / f"{run_id}.json").read_text())
+    assert meta["stopped_utc"] and "server" in meta["ended"]  # it closed its recording on the way out
+
+
+def _health(client: httpx.Client) -> dict[str, Any]:
+    try:
+        out: dict[str, Any] = client.get("/api/health").json()
+    except httpx.HTTPError:
+        return {}
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _is_python(pid: int) -> bool:
+    return "multiprocessing" in _cmdline(pid)
