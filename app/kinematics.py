@@ -182,10 +182,10 @@ def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     """Eqs. j_abs, j_rel, bi-man_diff_kin: J = [J_abs; J_rel] = [[J_1/2, J_2/2], [-J_1, J_2]], (12, 2 n_arm)."""
     n = J_1.shape[1]
     J = np.empty((12, 2 * n))
-    J[:6, :n] = 0.5 * J_1
-    J[:6, n:] = 0.5 * J_2
-    J[6:, :n] = -J_1
-    J[6:, n:] = J_2
+    for i in range(6):
+        for j in range(n):
+            J[i, j], J[i, n + j] = 0.5 * J_1[i, j], 0.5 * J_2[i, j]
+            J[6 + i, j], J[6 + i, n + j] = -J_1[i, j], J_2[i, j]
     return J
 
 
@@ -202,8 +202,12 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
     For a small rotation it is the rotation vector that turns R into R_d, in R's parent frame.
     Computed as vee(M - M^T) / 2 with M = R_d R^T, since sum_i r_i x d_i = vee(sum_i d_i r_i^T - r_i d_i^T).
     """
-    M = matmul(R_d, R.T)
-    return 0.5 * np.array([M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]])
+    e = np.zeros(3)
+    for k in range(3):  # M[i, j] = R_d[i, k] R[j, k]: the three differences without forming M
+        e[0] += 0.5 * (R_d[2, k] * R[1, k] - R_d[1, k] * R[2, k])
+        e[1] += 0.5 * (R_d[0, k] * R[2, k] - R_d[2, k] * R[0, k])
+        e[2] += 0.5 * (R_d[1, k] * R[0, k] - R_d[0, k] * R[1, k])
+    return e
 
 
 @njit(cache=True)

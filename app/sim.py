@@ -119,11 +119,6 @@ def _as_slice(index: np.ndarray) -> slice | np.ndarray:
     return index
 
 
-def push_wrench_at_com(force_world_n: np.ndarray, point_world_m: np.ndarray, com_world_m: np.ndarray) -> np.ndarray:
-    """The ``xfrc_applied`` row (force, torque about the body's centre of mass) for a force at a point."""
-    return np.concatenate((force_world_n, cross3(point_world_m - com_world_m, force_world_n)))
-
-
 class Plant:
     """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time with ``mj_step``."""
 
@@ -140,9 +135,10 @@ class Plant:
         self._sensor_z = _as_slice(np.array([m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]))
         self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
         self._warning_counts = self.data.warning.number  # a view: MjData's arrays live as long as it does
-        self._warned = 0
+        self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
+        self._push_on = [(False, False)] * len(ARMS)
         self._pushing = False
         self._pushed = False  # whether xfrc_applied holds a push from the last step
         self._rng = np.random.default_rng(self.sensor.seed)
@@ -161,7 +157,7 @@ class Plant:
         self.clear_pushes()
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        self._warned = int(self._warning_counts.sum())
+        self._warned = self._warning_counts.tobytes()
         # at rest the sensors read the static torques (gravity of links and load)
         self._tau_filtered = None
         self._tau_last = self._sensed(self.data.qfrc_bias[self._dof_adr].copy())
@@ -183,21 +179,29 @@ class Plant:
         Non-finite forces are refused; forces above MAX_PUSH_N are refused too (the caller clamps).
         """
         i = ARMS.index(check_arm(arm))
-        f = np.asarray(force_world_n, dtype=float)
-        if f.shape != (3,) or not np.isfinite(f).all():
+        try:
+            fx, fy, fz = (float(v) for v in force_world_n)  # plain floats: this runs every tick of a push
+        except (TypeError, ValueError):
+            raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}") from None
+        if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}")
-        norm = float(np.linalg.norm(f))
+        norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        p = np.zeros(3) if point_local_m is None else np.asarray(point_local_m, dtype=float)
-        if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
-            raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
-        self._push[i, :3] = f
-        self._push[i, 3:] = p
-        self._pushing = bool(self._push[:, :3].any())
+        p = np.zeros(3)
+        if point_local_m is None:
+            self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+        else:
+            p = np.asarray(point_local_m, dtype=float)
+            if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
+                raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
+            self._push[i] = (fx, fy, fz, *p.tolist())
+        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_local_m is not None and bool(p.any()))
+        self._pushing = any(force_on for force_on, _ in self._push_on)
 
     def clear_pushes(self) -> None:
         self._push[:] = 0.0
+        self._push_on = [(False, False)] * len(ARMS)  # per arm: a force, a point off the flange origin
         self._pushing = False
         self.data.xfrc_applied[:] = 0.0
 
@@ -206,15 +210,18 @@ class Plant:
         return self._push[ARMS.index(check_arm(arm)), :3].copy()
 
     def _apply_pushes(self) -> None:
-        """Write the pushes into ``xfrc_applied`` at the bodies' current placement."""
+        """Write the pushes into ``xfrc_applied`` (force, and its moment about the body's centre of mass),
+        at the bodies' current placement: an external force on the link, which the joint sensors feel."""
         d = self.data
-        for body, push in zip(self._flange_bodies, self._push, strict=True):
-            f = push[:3]
-            if not f.any():
-                d.xfrc_applied[body] = 0.0
+        for body, push, (force_on, point_on) in zip(self._flange_bodies, self._push, self._push_on, strict=True):
+            row = d.xfrc_applied[body]
+            if not force_on:
+                row[:] = 0.0
                 continue
-            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:]
-            d.xfrc_applied[body] = push_wrench_at_com(f, point, d.xipos[body])
+            f = push[:3]
+            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:] if point_on else d.xpos[body]
+            row[:3] = f
+            row[3:] = cross3(point - d.xipos[body], f)
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:
@@ -231,7 +238,7 @@ class Plant:
         mujoco.mj_step(self.model, d)
         # MuJoCo warns (and resets the state) on a non-finite or huge command, velocity, position or
         # acceleration; this plant has no contacts, so any warning at all is a fault
-        warned = int(self._warning_counts.sum())
+        warned = self._warning_counts.tobytes()  # comparing bytes is the cheapest test for any change
         if warned != self._warned:
             self._warned = warned
             raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")

@@ -7,11 +7,14 @@ process, so what the tests measure of it is what a user of the demo gets.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import csv
 import io
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -25,14 +28,18 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import msgspec
 import numpy as np
 import pytest
+import websockets
 from serving import serve_command, stop_server
 
 from app.cli import main as cli_main
-from app.loadtest import free_port
+from app.loadtest import CAMERA_MESSAGE, SceneClient, free_port
 from app.robot import Robot
 from app.server.session import log_columns
+
+HANDLE_K_LABEL = "Handle k [N/m]"
 
 REPO = Path(__file__).resolve().parent.parent
 START_TIMEOUT_S = 90.0
@@ -71,9 +78,9 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         while True:
             assert proc.poll() is None, f"the server exited with {proc.returncode}:\n{srv.log_text()}"
             assert time.monotonic() < deadline, f"the server did not become ready:\n{srv.log_text()}"
-            try:
-                health = client.get("/api/health").json()
+            try:  # state first: once it answers 200 the session exists, so the health read after knows it
                 st = client.get("/api/state")
+                health = client.get("/api/health").json()
             except httpx.TransportError:
                 time.sleep(0.1)
                 continue
@@ -118,7 +125,7 @@ def test_startup_reports_learning_then_runs(server: Server) -> None:
     assert progress, f"the learning phase was not seen: {server.startup}"
     assert progress == sorted(progress) and all(0.0 <= p <= 1.0 for p in progress)
     for status, _, code, text in server.startup:
-        if status != "running":
+        if status in ("starting", "learning"):
             assert code == 503, (status, code, text)
             assert "not ready" in json.loads(text)["detail"]
     log = server.log_text()
@@ -236,7 +243,7 @@ def test_gains_partial_update_and_validation(server: Server) -> None:
     assert r.json()["gains"] == {**before, "K_abs_pos_n_per_m": 30.0}
     assert c.get("/api/state").json()["gains"]["K_abs_pos_n_per_m"] == 30.0
     bad = c.post("/api/gains", json={"K_rel_pos_n_per_m": 1e7})
-    assert bad.status_code == 400 and "K_rel_pos_n_per_m" in bad.json()["detail"]
+    assert bad.status_code == 422 and "K_rel_pos_n_per_m" in bad.json()["detail"]  # the schema has the limits
     assert c.post("/api/gains", json={}).status_code == 400
     r = c.post("/api/gains", json={"K_abs_pos_n_per_m": before["K_abs_pos_n_per_m"]})
     assert r.json()["gains"] == before
@@ -272,12 +279,13 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     t0 = time.monotonic()
     assert c.get("/api/metrics").json()["recording"] == run_id
     time.sleep(1.0)
-    stop = c.post("/api/runs/stop")
+    stop = c.post("/api/runs/stop", json={"run_id": run_id})
     wall_s = time.monotonic() - t0
     assert stop.status_code == 200 and stop.json()["run_id"] == run_id and not stop.json()["recording"]
     meta = c.get(f"/api/runs/{run_id}").json()
     assert meta["note"] == "api test" and meta["decimation"] == decimation and meta["stopped_utc"]
-    assert meta["columns"] == columns
+    assert [col["name"] for col in meta["columns"]] == columns
+    assert all(col["unit"] and col["description"] for col in meta["columns"])
     assert any(r["run_id"] == run_id for r in c.get("/api/runs").json()["runs"])
 
     r = c.get(f"/api/runs/{run_id}/csv")
@@ -293,7 +301,16 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     dt = np.diff(values[:, columns.index("t_s")])
     assert np.allclose(dt, decimation * 1e-3, atol=1e-4)  # consecutive, decimated ticks
     assert np.all(values[:, columns.index("tau_vft_on")] == 1.0)
-    assert c.post("/api/runs/stop").json() == {"run_id": None, "recording": False, "meta": None}
+    mcap = c.get(f"/api/runs/{run_id}/mcap")
+    assert mcap.status_code == 200 and mcap.content.startswith(b"\x89MCAP0\r\n")
+    assert mcap.headers["content-disposition"] == f'attachment; filename="{run_id}.mcap"'
+    figure = c.get(f"/api/runs/{run_id}/figure.png")
+    assert figure.status_code == 200 and figure.content.startswith(b"\x89PNG\r\n\x1a\n")
+    assert figure.headers["content-type"] == "image/png"
+    listed = next(r for r in c.get("/api/runs").json()["runs"] if r["run_id"] == run_id)
+    assert (listed["mcap_url"], listed["figure_url"]) == (f"/api/runs/{run_id}/mcap", f"/api/runs/{run_id}/figure.png")
+    again = c.post("/api/runs/stop", json={"run_id": run_id})  # stopping a finished run: its metadata
+    assert again.status_code == 200 and not again.json()["recording"] and again.json()["meta"]["rows"] == meta["rows"]
 
 
 def test_cmps_listing_detail_and_trajectory(server: Server) -> None:
@@ -359,9 +376,21 @@ BAD_REQUESTS: list[tuple[str, str, str | None, set[int]]] = [
     ("POST", "/api/switches", '{"tau_vft": "off"}', {422}),
     ("POST", "/api/switches", '{"variant": "nope"}', {422}),
     ("POST", "/api/switches", '{"variant": "rec", "tau_vft": true}', {422}),
-    ("POST", "/api/gains", '{"K_q_nm_per_rad": -1}', {400}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": -1}', {422}),
     ("POST", "/api/gains", '{"K_q_nm_per_rad": NaN}', {422}),
-    ("POST", "/api/gains", '{"K_q_nm_per_rad": 1e308}', {400}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 1e308}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": true}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": "25"}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 0}', {422}),
+    ("POST", "/api/gains", '{"K_q_nm_per_rad": 5000}', {422}),
+    ("POST", "/api/gains", '{"damping_ratio": 0}', {422}),
+    ("POST", "/api/push", '{"peak_n": "20"}', {422}),
+    ("POST", "/api/push", '{"peak_n": true}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": true}', {422}),
+    ("POST", "/api/runs/start", '{"decimation": "10"}', {422}),
+    ("POST", "/api/runs/stop", "{}", {422}),
+    ("POST", "/api/runs/stop", '{"run_id": "not-a-run"}', {422}),
+    ("POST", "/api/runs/stop", '{"run_id": "run-20000101-000000-abcdef"}', {404}),
     ("POST", "/api/gains", '{"unknown_gain": 1}', {422}),
     ("POST", "/api/control", '{"action": "explode"}', {422}),
     ("POST", "/api/runs/start", '{"decimation": 0}', {422}),
@@ -388,7 +417,7 @@ BAD_REQUESTS: list[tuple[str, str, str | None, set[int]]] = [
     ("GET", "/api/cmps/cmp_6dof_2.50kg/trajectory?dt_s=abc", None, {422}),
     ("GET", "/static/..%2F..%2Fpyproject.toml", None, {400, 404}),
     ("GET", "/api/nothing-here", None, {404}),
-    ("DELETE", "/api/push", None, {405}),
+    ("DELETE", "/api/push", None, {405, 415}),  # the JSON-body check comes first
 ]
 
 
@@ -403,7 +432,7 @@ def test_bad_input_is_refused(server: Server, method: str, path: str, body: str 
 
 def test_non_json_content_type_is_refused(server: Server) -> None:
     r = server.client.post("/api/push", content='{"peak_n": 20}', headers={"content-type": "text/plain"})
-    assert r.status_code == 422
+    assert r.status_code == 415
 
 
 def test_server_still_healthy_after_bad_input(server: Server) -> None:
@@ -425,6 +454,302 @@ def test_server_still_healthy_after_bad_input(server: Server) -> None:
     assert not [e for e in events if e["kind"] in ("command_error", "divergence")], events
     assert server.proc.poll() is None
     assert "Traceback" not in server.log_text()
+
+
+def test_bad_files_never_make_500s_nor_show_server_paths(server: Server) -> None:
+    """The finding: one run-metadata file with wrong types broke GET /api/runs; errors carried paths."""
+    c = server.client
+    runs = server.data / "runs"
+    broken_id = "run-20200101-000000-bad000"
+    (runs / f"{broken_id}.json").write_text(json.dumps({"run_id": broken_id, "rows": "many", "decimation": True}))
+    (runs / "run-20200101-000001-bad001.json").write_text("{ not json")
+    (server.data / "cmp_6dof_9.00kg.npz").write_bytes(b"not an npz file")
+    try:
+        listing = c.get("/api/runs")
+        assert listing.status_code == 200
+        assert {b["name"] for b in listing.json()["broken"]} == {f"{broken_id}.json", "run-20200101-000001-bad001.json"}
+        assert all(r["run_id"] != broken_id for r in listing.json()["runs"])
+        one = c.get(f"/api/runs/{broken_id}")
+        assert one.status_code == 409 and "wrong type" in one.json()["detail"]
+        assert c.get(f"/api/runs/{broken_id}/csv").status_code == 409
+        missing = c.get("/api/runs/run-20200101-000002-abcdef")
+        assert missing.status_code == 404
+        assert not any(r["run_id"] in missing.text for r in listing.json()["runs"])  # no other run ids
+        cmps = c.get("/api/cmps")
+        assert cmps.status_code == 200 and [p["name"] for p in cmps.json()["invalid"]] == ["cmp_6dof_9.00kg"]
+        bad_cmp = c.get("/api/cmps/cmp_6dof_9.00kg")
+        assert bad_cmp.status_code == 409
+        for r in (listing, one, missing, cmps, bad_cmp, c.get("/api/health")):
+            assert str(server.data) not in r.text and str(server.data.resolve()) not in r.text
+            assert "/tmp/" not in r.text
+    finally:
+        for path in (runs / f"{broken_id}.json", runs / "run-20200101-000001-bad001.json"):
+            path.unlink()
+        (server.data / "cmp_6dof_9.00kg.npz").unlink()
+
+
+# -- only the user's own browser drives the robots ------------------------------------------------
+FOREIGN = "http://evil.example"
+
+
+def handshake_status(client: SceneClient) -> int:
+    """The HTTP status of a scene websocket handshake (101 when it is accepted)."""
+
+    async def attempt() -> int:
+        try:
+            await client.connect()
+        except websockets.InvalidStatus as exc:
+            return int(exc.response.status_code)
+        await client.close()
+        return 101
+
+    return asyncio.run(attempt())
+
+
+def raw_handshake_status(port: int, host: str) -> int:
+    """The status of a websocket handshake to /scene with a given Host header (written by hand: clients
+    set Host from the URL)."""
+    import base64
+
+    import viser
+
+    key = base64.b64encode(os.urandom(16)).decode()
+    request = (
+        f"GET /scene HTTP/1.1\r\nHost: {host}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+        f"Sec-WebSocket-Protocol: viser-v{viser.__version__}\r\n\r\n"
+    )
+    with socket.create_connection(("127.0.0.1", port), timeout=5.0) as sock:
+        sock.sendall(request.encode())
+        status_line = sock.recv(4096).split(b"\r\n", 1)[0].decode()
+    return int(status_line.split()[1])
+
+
+def test_a_foreign_host_is_refused_on_http_and_on_the_websocket(server: Server) -> None:
+    """DNS rebinding: a page of evil.example whose name now resolves to 127.0.0.1."""
+    r = server.client.get("/api/health", headers={"Host": f"evil.example:{server.port}"})
+    assert r.status_code == 403 and "Host" in r.json()["detail"]
+    r = server.client.post("/api/control", json={"action": "pause"}, headers={"Host": "evil.example"})
+    assert r.status_code == 403 and not server.client.get("/api/state").json()["paused"]
+    assert raw_handshake_status(server.port, host=f"evil.example:{server.port}") == 403
+    assert raw_handshake_status(server.port, host=f"127.0.0.1:{server.port}") == 101
+    assert server.client.get("/api/health", headers={"Host": f"localhost:{server.port}"}).status_code == 200
+
+
+def test_a_foreign_origin_can_neither_push_nor_record(server: Server) -> None:
+    """The finding: from a foreign origin we pushed the left arm with 50 N and started a recording."""
+    wait_until_quiet(server)
+    c = server.client
+    foreign = {"Origin": FOREIGN}
+    r = c.post("/api/push", json={"arm": "left", "peak_n": 50.0, "duration_s": 1.0}, headers=foreign)
+    assert r.status_code == 403 and "Origin" in r.json()["detail"]
+    assert c.post("/api/runs/start", json={}, headers=foreign).status_code == 403
+    assert c.post("/api/runs/start", json={}, headers={"Origin": "null"}).status_code == 403
+    assert c.post("/api/runs/start", json={}, headers={"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    time.sleep(0.3)
+    metrics = c.get("/api/metrics").json()
+    assert max(metrics["applied_n"]) == 0.0 and metrics["recording"] is None
+    own = {"Origin": f"http://127.0.0.1:{server.port}"}  # the landing page itself may
+    assert c.post("/api/control", json={"action": "resume"}, headers=own).status_code == 200
+    assert c.get("/api/runs/run-20000101-000000-abcdef", headers=foreign).status_code == 404  # reads are not state
+
+
+def test_a_cross_site_form_cannot_stop_a_recording(server: Server) -> None:
+    """The finding: POST /api/runs/stop took no body, so a cross-site HTML form could call it."""
+    c = server.client
+    run_id = c.post("/api/runs/start", json={"decimation": 50}).json()["run_id"]
+    try:
+        form = {"content-type": "application/x-www-form-urlencoded"}
+        assert c.post("/api/runs/stop", content=f"run_id={run_id}", headers=form).status_code == 415
+        assert c.post("/api/runs/stop", content="", headers={"content-type": "text/plain"}).status_code == 415
+        assert c.get("/api/metrics").json()["recording"] == run_id
+    finally:
+        assert c.post("/api/runs/stop", json={"run_id": run_id}).status_code == 200
+
+
+def test_the_scene_websocket_refuses_foreign_origins_at_the_handshake(server: Server) -> None:
+    assert handshake_status(SceneClient(server.port, origin=FOREIGN)) == 403
+    assert handshake_status(SceneClient(server.port, origin="null")) == 403
+    assert handshake_status(SceneClient(server.port)) == 101  # the page's own origin
+
+
+def test_the_scene_is_served_on_the_main_port(server: Server) -> None:
+    health = server.client.get("/api/health").json()
+    assert health["scene_url"] == f"http://127.0.0.1:{server.port}/scene/"
+    page = server.client.get("/scene/")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html") and "<html" in page.text
+    assert server.client.get("/scene", follow_redirects=False).status_code == 307
+
+
+def test_the_internal_scene_port_drops_direct_connections(server: Server) -> None:
+    """A page in the user's browser can reach 127.0.0.1:<internal port> too: only the proxy may use it."""
+    import viser
+    from websockets.asyncio.client import connect
+
+    async def direct() -> str:
+        async with connect(
+            f"ws://127.0.0.1:{server.viser_port}", subprotocols=[f"viser-v{viser.__version__}"], proxy=None
+        ) as ws:  # type: ignore[list-item]
+            try:
+                async with asyncio.timeout(5.0):
+                    await ws.send(msgspec.msgpack.encode(CAMERA_MESSAGE))
+                    async for _ in ws:
+                        pass
+            except TimeoutError:
+                return "still open after 5 s"
+            except websockets.ConnectionClosed:
+                pass
+            return f"closed with {ws.close_code}"
+
+    assert asyncio.run(direct()) == "closed with 1008"
+
+
+def test_six_concurrent_recording_clients_get_one_recording_and_their_own_answers(server: Server) -> None:
+    """The finding: 5 of 24 concurrent start replies named another client's run. One recording at a time now."""
+    for _ in range(4):  # 24 starts in all, as in the finding
+        barrier = threading.Barrier(6)
+        answers: list[httpx.Response] = []
+
+        def start(barrier: threading.Barrier = barrier, answers: list[httpx.Response] = answers) -> None:
+            with httpx.Client(base_url=f"http://127.0.0.1:{server.port}", timeout=10.0) as own:
+                barrier.wait(timeout=10.0)
+                r = own.post("/api/runs/start", json={"decimation": 100, "note": "concurrent"})
+            answers.append(r)  # list.append is atomic
+
+        threads = [threading.Thread(target=start) for _ in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=20.0)
+        codes = sorted(r.status_code for r in answers)
+        assert codes == [200, 409, 409, 409, 409, 409], [r.text[:200] for r in answers]
+        (winner,) = [r.json() for r in answers if r.status_code == 200]
+        assert winner["meta"]["run_id"] == winner["run_id"] == server.client.get("/api/metrics").json()["recording"]
+        for r in answers:
+            if r.status_code == 409:
+                assert "one recording at a time" in r.json()["detail"] and winner["run_id"] not in r.json()["detail"]
+        stop = server.client.post("/api/runs/stop", json={"run_id": winner["run_id"]})
+        assert stop.status_code == 200 and not stop.json()["recording"] and stop.json()["meta"]["stopped_utc"]
+
+
+def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
+    """The finding: a NaN from the Handle k slider was shared by all clients; then every other drag gave 0 N,
+    a drag in progress kept its last force, and pose updates dropped to 6/s."""
+    wait_until_quiet(server)
+    tcp = server.client.get("/api/state").json()["tcp_m"]["left"]
+    gains = server.client.get("/api/gains").json()["gains"]
+
+    async def scenario() -> dict[str, Any]:
+        a, b = SceneClient(server.port), SceneClient(server.port)
+        for c in (a, b):
+            await c.connect()
+            await c.send_camera()
+        await a.wait_for_gui(HANDLE_K_LABEL)
+        await a.wait_for_gui("K_q [Nm/rad]")
+        await b.wait_for_control("/left/handle")
+        for value in (float("nan"), float("inf"), -5.0, 1e9):
+            await a.set_gui(HANDLE_K_LABEL, value)
+            await a.set_gui("K_q [Nm/rad]", value)
+        await a.receive(0.5)
+        held = (tcp[0], tcp[1] + 0.05, tcp[2])  # 5 cm: 10 N at B's own 200 N/m
+        await b.drag("/left/handle", held, "start")
+        await b.drag("/left/handle", held)
+        windows = await b.receive(1.0)
+        during = server.client.get("/api/metrics").json()
+        await b.drag("/left/handle", held, "end")
+        await b.receive(0.5)
+        after = server.client.get("/api/metrics").json()
+        for c in (a, b):
+            await c.close()
+        return {"during": during, "after": after, "windows_per_s": windows / 1.0}
+
+    out = asyncio.run(scenario())
+    applied = out["during"]["applied_n"][0]
+    assert 1.0 < applied < 15.0, out["during"]  # B's drag pulls (at most 10 N at 200 N/m; the arm yields)
+    assert out["after"]["applied_n"][0] == 0.0  # and the release removes it
+    assert out["windows_per_s"] > 10.0  # pose updates kept flowing
+    assert server.client.get("/api/gains").json()["gains"] == gains  # the gain slider refused every value
+    health = server.client.get("/api/health").json()
+    assert health["ready"], health
+
+
+def test_a_server_bound_beyond_loopback_needs_its_token_from_everyone(server: Server, tmp_path: Path) -> None:
+    """Bound to 0.0.0.0 (tested over 127.0.0.1 only): the URL with ?token= is printed; without it 401/403."""
+    data = tmp_path / "data"
+    data.mkdir()
+    for cmp_file in server.data.glob("cmp_*.npz"):
+        shutil.copy(cmp_file, data / cmp_file.name)
+    port, viser_port = free_port(), free_port()
+    token = "a-test-token-0123456789"
+    cmd = [*serve_command(port, viser_port, data)]
+    cmd[cmd.index("serve") + 1 : cmd.index("serve") + 1] = ["--host", "0.0.0.0"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "BIMANUAL_CMP_TOKEN": token}
+    log = tmp_path / "server.log"
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=out, stderr=out, env=env)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, timeout=10.0) as c:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while time.monotonic() < deadline:
+                with contextlib.suppress(httpx.TransportError):
+                    if c.get("/api/health", headers={"Authorization": f"token {token}"}).json().get("ready"):
+                        break
+                time.sleep(0.2)
+            text = log.read_text()
+            assert f"landing page: http://127.0.0.1:{port}/?token={token}" in text
+            assert "warning: bound to 0.0.0.0" in text
+            assert c.get("/api/health").status_code == 401
+            assert c.get("/").status_code == 401
+            assert c.get("/api/health", params={"token": "wrong-token"}).status_code == 403
+            assert c.post("/api/control", json={"action": "pause"}).status_code == 401
+            first = c.get("/", params={"token": token})
+            assert first.status_code == 200 and "bimanual_cmp_token" in first.headers["set-cookie"]
+            assert "HttpOnly" in first.headers["set-cookie"] and "SameSite=Strict" in first.headers["set-cookie"]
+            with httpx.Client(base_url=base, timeout=10.0, cookies={"bimanual_cmp_token": token}) as browser:
+                assert browser.get("/api/health").json()["ready"]
+                assert browser.post("/api/control", json={"action": "resume"}).status_code == 200
+                assert browser.get("/api/health", headers={"Host": "evil.example"}).status_code == 403
+            assert handshake_status(SceneClient(port)) == 403  # the websocket needs it too
+            assert handshake_status(SceneClient(port, token="wrong-token")) == 403
+            assert handshake_status(SceneClient(port, token=token)) == 101
+    finally:
+        stop_server(proc)
+
+
+def test_the_token_comes_from_the_flag_the_environment_or_is_generated(monkeypatch: pytest.MonkeyPatch) -> None:
+    from app.server.app import resolve_token
+
+    monkeypatch.delenv("BIMANUAL_CMP_TOKEN", raising=False)
+    assert resolve_token("127.0.0.1", None) is None  # loopback: no token unless asked for
+    assert resolve_token("127.0.0.1", "given-token") == "given-token"
+    generated = resolve_token("0.0.0.0", None)
+    assert generated is not None and len(generated) >= 24 and generated != resolve_token("0.0.0.0", None)
+    monkeypatch.setenv("BIMANUAL_CMP_TOKEN", "from-the-env")
+    assert resolve_token("0.0.0.0", None) == "from-the-env"
+    assert resolve_token("::", "flag-wins-here") == "flag-wins-here"
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--token", "short"],
+        ["--token", "has space in it"],
+        ["--allow-host", "*"],
+        ["--host", "http://x"],
+        ["--run-max-mb", "0"],
+        ["--run-max-s", "nan"],
+        ["--runs-keep", "0"],
+        ["--runs-keep-mb", "-1"],
+        ["--run-min-free-mb", "abc"],
+    ],
+    ids=lambda a: " ".join(a),
+)
+def test_serve_refuses_bad_flags_before_starting(args: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli_main(["serve", *args])
+    assert exit_.value.code == 2
+    assert "error:" in capsys.readouterr().err
 
 
 # -- the process ----------------------------------------------------------------------------------
