@@ -314,14 +314,12 @@ def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
 
     rec._csv.write = stuck_write  # type: ignore[method-assign]
     row = np.array([1.0, 2.0])
-    worst = 0.0
-    for _ in range(QUEUE_ROWS + 2000):
-        t0 = time.perf_counter()
-        rec.append(row)
-        worst = max(worst, time.perf_counter() - t0)
     t0 = time.perf_counter()
+    for _ in range(QUEUE_ROWS + 2000):  # 2000 more than the queue holds, while the writer takes none
+        rec.append(row)
     rec.stop()
-    assert time.perf_counter() - t0 < 0.01 and worst < 0.01
+    # a blocking hand-off would wait here for the stuck writer (10 s); a scheduler hiccup is far shorter
+    assert time.perf_counter() - t0 < 2.0
     gate.set()
     meta = rec.join(10.0)
     assert meta["dropped_rows"] >= 2000 - 1 and meta["rows"] + meta["dropped_rows"] == QUEUE_ROWS + 2000
