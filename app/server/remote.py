@@ -57,10 +57,11 @@ HUNG_S = 5.0
 MAX_RESTARTS = 3
 RESTART_WINDOW_S = 60.0
 PR_SET_PDEATHSIG = 1
-#: The loop process asks for this niceness (a higher priority than normal processes). Only granted
-#: with CAP_SYS_NICE (or a raised RLIMIT_NICE); otherwise it keeps the normal priority, and the web
-#: side still runs nicer than it (app.server.app.WEB_NICE).
-LOOP_NICE = -5
+#: The loop process asks for this niceness (a higher priority than normal processes, and than the -8
+#: Chromium gives its own browser and GPU processes when it may). Only granted with CAP_SYS_NICE (or a
+#: raised RLIMIT_NICE); otherwise it keeps the normal priority, and the web side still runs nicer than
+#: it (app.server.app.WEB_NICE).
+LOOP_NICE = -10
 
 log = logging.getLogger(__name__)
 
