@@ -284,7 +284,8 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     assert stop.status_code == 200 and stop.json()["run_id"] == run_id and not stop.json()["recording"]
     meta = c.get(f"/api/runs/{run_id}").json()
     assert meta["note"] == "api test" and meta["decimation"] == decimation and meta["stopped_utc"]
-    assert meta["columns"] == columns
+    assert [col["name"] for col in meta["columns"]] == columns
+    assert all(col["unit"] and col["description"] for col in meta["columns"])
     assert any(r["run_id"] == run_id for r in c.get("/api/runs").json()["runs"])
 
     r = c.get(f"/api/runs/{run_id}/csv")
@@ -300,6 +301,14 @@ def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: li
     dt = np.diff(values[:, columns.index("t_s")])
     assert np.allclose(dt, decimation * 1e-3, atol=1e-4)  # consecutive, decimated ticks
     assert np.all(values[:, columns.index("tau_vft_on")] == 1.0)
+    mcap = c.get(f"/api/runs/{run_id}/mcap")
+    assert mcap.status_code == 200 and mcap.content.startswith(b"\x89MCAP0\r\n")
+    assert mcap.headers["content-disposition"] == f'attachment; filename="{run_id}.mcap"'
+    figure = c.get(f"/api/runs/{run_id}/figure.png")
+    assert figure.status_code == 200 and figure.content.startswith(b"\x89PNG\r\n\x1a\n")
+    assert figure.headers["content-type"] == "image/png"
+    listed = next(r for r in c.get("/api/runs").json()["runs"] if r["run_id"] == run_id)
+    assert (listed["mcap_url"], listed["figure_url"]) == (f"/api/runs/{run_id}/mcap", f"/api/runs/{run_id}/figure.png")
     again = c.post("/api/runs/stop", json={"run_id": run_id})  # stopping a finished run: its metadata
     assert again.status_code == 200 and not again.json()["recording"] and again.json()["meta"]["rows"] == meta["rows"]
 

@@ -6,10 +6,13 @@
 - ``runlog``: run logs; ``state``: what the web side shares.
 - ``api``: the HTTP API (schemas and one router per tag); ``scene``: the viser scene.
 - ``security`` and ``proxy``: Host/Origin/token checks, and the scene under ``/scene`` on the main port.
+- ``columns``, ``events``, ``export``, ``hold``: the run logs' column table, the events' words, the
+  MCAP and figure exports, and the held reference of "stop trajectory".
 """
 
-from pathlib import Path
+from app.resources import resource_dir
 
-STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
+#: The landing page's files (the installed package data, or the repository's static/).
+STATIC_DIR = resource_dir("static")
 
 __all__ = ["STATIC_DIR"]

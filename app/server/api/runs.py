@@ -28,6 +28,7 @@ from app.server.api.schemas import (
     RunSummary,
     StopRequest,
 )
+from app.server.export import RunTable, figure_png, mcap_bytes
 from app.server.protocol import StartRecording, StopRecording
 from app.server.runlog import RUN_ID_PATTERN
 from app.server.state import ServerState
@@ -49,12 +50,15 @@ RUN_LINKS = {
 }
 
 router = APIRouter(prefix="/api", tags=["runs"])
+#: The downloads of a run: field prefix in RunSummary -> path under /api/runs/{run_id}/.
+RUN_FILES = {"csv": "csv", "mcap": "mcap", "figure": "figure.png"}
 
 
 def run_summary(meta: dict[str, Any], cls: type[RunSummary] = RunSummary) -> RunSummary:
     """Run metadata as a model, with the URL of its CSV."""
     run_id = str(meta.get("run_id", ""))
-    return cls.model_validate({**meta, "csv_url": f"/api/runs/{run_id}/csv"})
+    urls = {f"{kind}_url": f"/api/runs/{run_id}/{path}" for kind, path in RUN_FILES.items()}
+    return cls.model_validate({**meta, **urls})
 
 
 def run_meta(state: ServerState, run_id: str) -> RunMeta:
@@ -138,3 +142,47 @@ def get_run_csv(state: State, run_id: RunId) -> Response:
         media_type="text/csv",
         headers={"Content-Disposition": f'attachment; filename="{run_id}.csv"', "Cache-Control": "no-store"},
     )
+
+
+def run_table(state: ServerState, run_id: str) -> RunTable:
+    """A run's CSV (its complete lines) and metadata as a table; 409 while it has no row yet."""
+    meta = state.runs.meta(run_id)  # 400 / 404 / 409 before any file is read
+    table = RunTable.from_csv(state.runs.complete_csv_bytes(run_id), meta)
+    if table.rows == 0:
+        raise HTTPException(status_code=409, detail=f"the run {run_id} has no rows yet")
+    return table
+
+
+def download(data: bytes, media_type: str, filename: str) -> Response:
+    headers = {"Content-Disposition": f'attachment; filename="{filename}"', "Cache-Control": "no-store"}
+    return Response(content=data, media_type=media_type, headers=headers)
+
+
+@router.get(
+    "/runs/{run_id}/mcap",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "the run as MCAP (JSON messages)"},
+        **RUN_RESPONSES,
+        409: {"model": ErrorResponse, "description": "the run has no rows yet, or its files are broken"},
+    },
+)
+def get_run_mcap(state: State, run_id: RunId) -> Response:
+    """Download a run as MCAP for Foxglove: joint states, TCP frames, forces (vectors and arrows), errors,
+    the controller's state and the events (channels in app.server.export)."""
+    return download(mcap_bytes(run_table(state, run_id)), "application/octet-stream", f"{run_id}.mcap")
+
+
+@router.get(
+    "/runs/{run_id}/figure.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "errors, forces and torque terms over time"},
+        **RUN_RESPONSES,
+        409: {"model": ErrorResponse, "description": "the run has no rows yet, or its files are broken"},
+    },
+)
+def get_run_figure(state: State, run_id: RunId) -> Response:
+    """A figure of the run like the paper's Figs. 4-8: |e_abs| and |e_rel|, the hands' distance error,
+    applied and estimated forces per arm, and the torque terms per arm, over time (matplotlib)."""
+    return download(figure_png(run_table(state, run_id)), "image/png", f"{run_id}.png")

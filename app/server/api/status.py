@@ -117,6 +117,7 @@ def get_metrics(s: Session) -> MetricsResponse:
         playing=bool(m["playing"]),
         recording=m["recording"],
         switches=switches_model(s.snapshot().switches),
+        variant=variant_of(s.snapshot().switches),
         loop=LoopSummary(**{k: finite(v) for k, v in m["loop"].items()}),
         events=[event_model(e) for e in s.recent_events(METRICS_EVENTS)],
     )

@@ -17,9 +17,11 @@ import logging
 import threading
 import time
 
+import mujoco
 import numpy as np
 import viser
 
+from app.robot import SCENE_PATH
 from app.server.scene.gui import SceneGui
 from app.server.scene.handles import ForceHandles
 from app.server.scene.meshes import RobotNodes, build_robot_nodes, set_abs_frames_visible, update_nodes
@@ -31,10 +33,39 @@ log = logging.getLogger(__name__)
 UPDATE_HZ = 40.0  # poses, arrows, handles, drag refresh
 GUI_SYNC_HZ = 5.0  # GUI values, metrics text, status
 PLOT_HZ = 4.0
-CAMERA_POSITION_M = (1.65, -1.05, 1.0)
-CAMERA_LOOK_AT_M = (0.45, 0.12, 0.22)
+#: Where the initial camera looks from: behind the arms and above (world), so that the left arm is on
+#: the left of the screen and both arms are at the same depth.
+CAMERA_DIRECTION = (-1.0, -0.15, 0.9)
+#: viser's default vertical field of view [rad], and the room left around the arms in the view.
+CAMERA_FOV_RAD = np.deg2rad(75.0)
+CAMERA_MARGIN = 1.5
 #: What may go wrong in one update of the scene (a client leaving mid-send, a session restarting).
 SCENE_ERRORS = (RuntimeError, ValueError, KeyError, OSError)
+
+
+def framing_camera(
+    points_m: np.ndarray, direction: tuple[float, float, float] = CAMERA_DIRECTION, fov_rad: float = CAMERA_FOV_RAD
+) -> tuple[np.ndarray, np.ndarray]:
+    """A camera (position, look-at) [m] that sees every point, looking at their centre from a direction.
+
+    The points' bounding sphere (centre of their box, radius to the farthest point) fits in the
+    field of view with CAMERA_MARGIN to spare.
+    """
+    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    centre = 0.5 * (p.min(axis=0) + p.max(axis=0))
+    radius = max(float(np.linalg.norm(p - centre, axis=1).max()), 0.1)
+    d = np.asarray(direction, dtype=float)
+    distance = CAMERA_MARGIN * radius / np.sin(0.5 * fov_rad)
+    return centre + distance * d / np.linalg.norm(d), centre
+
+
+def home_points() -> np.ndarray:
+    """The bodies and TCP sites of the scene model at its home keyframe [m] (what the camera frames)."""
+    model = mujoco.MjModel.from_xml_path(str(SCENE_PATH))
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, 0)
+    mujoco.mj_kinematics(model, data)
+    return np.vstack([data.xpos[1:], data.site_xpos])
 
 
 class SceneServer:
@@ -102,9 +133,9 @@ class SceneServer:
                 "free it or choose another port for the 3D scene"
             )
         self._server = server
-        server.initial_camera.position = CAMERA_POSITION_M
-        server.initial_camera.look_at = CAMERA_LOOK_AT_M
         server.initial_camera.up = (0.0, 0.0, 1.0)
+        # set before any client connects (viser sends the initial camera on connect)
+        server.initial_camera.position, server.initial_camera.look_at = framing_camera(home_points())
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
         self.gui.build_status(server.gui)
@@ -163,7 +194,8 @@ class SceneServer:
         with self._lock:
             if self._built.is_set():
                 return
-            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, session.snapshot())
+            snap = session.snapshot()
+            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
             self.gui.build(self.server.gui, session)
             self._built.set()
         for client in self.server.get_clients().values():
