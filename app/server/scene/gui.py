@@ -320,7 +320,7 @@ class SceneGui:
                 0.0,
                 float(self.gui_push_duration.value),
             )
-        except (InputError, TypeError, ValueError) as exc:
+        except (BimanualCmpError, TypeError, ValueError) as exc:  # UnknownNameError too: an arm that is none
             self.gui_push_status.content = f"push refused: {exc}"
             return None
         return self.send_push(push)
