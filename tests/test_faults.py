@@ -27,6 +27,7 @@ from app.loadtest import free_port
 from app.robot import Robot
 from app.server import STATIC_DIR
 from app.server.api import create_app
+from app.server.columns import Column
 from app.server.protocol import SetHandleForce, StartRecording, StopRecording
 from app.server.remote import HUNG_S, SessionProcess
 from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
@@ -304,7 +305,8 @@ def test_too_little_free_space_refuses_to_start(tmp_path: Path, robot: Robot, sh
 def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
     """The writer thread stalls (a hung disk): append and stop stay non-blocking, rows are dropped and counted."""
     store = RunStore(tmp_path / "runs", RunLimits(min_free_bytes=0))
-    rec = RunRecorder(store, ["a", "b"], {}, 1, store.limits)
+    columns = [Column("a", "1", "first"), Column("b", "1", "second")]
+    rec = RunRecorder(store, columns, {}, 1, store.limits)
     gate = threading.Event()
     real_write = rec._csv.write
 
