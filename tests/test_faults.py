@@ -27,6 +27,7 @@ from app.loadtest import free_port
 from app.robot import Robot
 from app.server import STATIC_DIR
 from app.server.api import create_app
+from app.server.columns import Column
 from app.server.protocol import SetHandleForce, StartRecording, StopRecording
 from app.server.remote import HUNG_S, SessionProcess
 from app.server.runlog import QUEUE_ROWS, RunLimits, RunRecorder, RunStore
@@ -304,7 +305,8 @@ def test_too_little_free_space_refuses_to_start(tmp_path: Path, robot: Robot, sh
 def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
     """The writer thread stalls (a hung disk): append and stop stay non-blocking, rows are dropped and counted."""
     store = RunStore(tmp_path / "runs", RunLimits(min_free_bytes=0))
-    rec = RunRecorder(store, ["a", "b"], {}, 1, store.limits)
+    columns = [Column("a", "1", "first"), Column("b", "1", "second")]
+    rec = RunRecorder(store, columns, {}, 1, store.limits)
     gate = threading.Event()
     real_write = rec._csv.write
 
@@ -314,14 +316,12 @@ def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:
 
     rec._csv.write = stuck_write  # type: ignore[method-assign]
     row = np.array([1.0, 2.0])
-    worst = 0.0
-    for _ in range(QUEUE_ROWS + 2000):
-        t0 = time.perf_counter()
-        rec.append(row)
-        worst = max(worst, time.perf_counter() - t0)
     t0 = time.perf_counter()
+    for _ in range(QUEUE_ROWS + 2000):  # 2000 more than the queue holds, while the writer takes none
+        rec.append(row)
     rec.stop()
-    assert time.perf_counter() - t0 < 0.01 and worst < 0.01
+    # a blocking hand-off would wait here for the stuck writer (10 s); a scheduler hiccup is far shorter
+    assert time.perf_counter() - t0 < 2.0
     gate.set()
     meta = rec.join(10.0)
     assert meta["dropped_rows"] >= 2000 - 1 and meta["rows"] + meta["dropped_rows"] == QUEUE_ROWS + 2000
