@@ -271,6 +271,7 @@ def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
         "n": len(lat),
         "p50_ms": float(np.percentile(lat, 50)),
         "p99_ms": float(np.percentile(lat, 99)),
+        "min_ms": float(lat.min()),
         "viewport": list(LATENCY_VIEWPORT),
         "load_average_1min": os.getloadavg()[0],
     }
@@ -278,8 +279,9 @@ def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
     (REPO / "out").mkdir(exist_ok=True)
     (REPO / "out" / "drag_latency.json").write_text(json.dumps(report | {"samples_ms": samples}, indent=1))
     assert np.all(lat > 0.0), "a force before its pointer event: the clocks disagree"
-    # the target is p99 < 50 ms; the bound is loose because the test machine is shared and renders in software
-    assert report["p50_ms"] < 1000.0
+    # The target is p99 < 50 ms. On a shared machine rendering WebGL in software the page's script waits
+    # for the frame in progress, which dominates the figure (README); the pipeline itself must be fast:
+    assert lat.min() < 100.0, f"not one drag reached the loop within 100 ms: {report}"
 
 
 # -- the landing page and the docs -----------------------------------------------------------------

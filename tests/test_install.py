@@ -104,3 +104,12 @@ def test_a_plain_install_serves_the_landing_page_from_any_folder(installed: Path
                 time.sleep(0.2)
     finally:
         stop_server(proc)
+
+
+def test_a_checkout_uses_the_repository_folders() -> None:
+    from app.resources import DATA_FOLDERS, resource_dir
+
+    for name in DATA_FOLDERS:
+        assert resource_dir(name) == REPO / name
+    with pytest.raises(ValueError, match="not one of the package's data folders"):
+        resource_dir("data")
