@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from app.control import VARIANTS
-from app.errors import InputError
+from app.errors import InputError, StorageError
 from app.robot import ARMS, Robot
 from app.server.columns import GROUPS, RunLayout, gain_unit, parse_name
 from app.server.export import (
@@ -220,6 +220,9 @@ def test_a_file_that_is_not_a_run_log_is_refused() -> None:
         RunTable.from_csv(b"hello\n1,2\n")
     with pytest.raises(InputError, match="columns"):
         RunTable.from_csv(b"t_s,q[a]\n1,2\n3\n")
+    old = RunTable.from_csv(b"t_s,traj_t_s,q[left/a1]\n0,0,0.1\n", {"run_id": "run-old"})
+    with pytest.raises(StorageError, match=r"run-old has no column .* older version"):
+        mcap_bytes(old)
     empty = RunTable.from_csv(b"t_s,q[a]\n")
     assert empty.rows == 0
     with pytest.raises(InputError, match="no rows"):

@@ -37,7 +37,7 @@ import numpy as np
 
 from app import __version__
 from app.control import VFT_TRANSLATIONS, Switches, variant_of
-from app.errors import InputError
+from app.errors import InputError, StorageError
 from app.robot import ARMS
 from app.server.columns import AXES, GAIN_NAMES, QUATERNION, SWITCH_NAMES, parse_name
 from app.server.events import (
@@ -104,11 +104,17 @@ class RunTable:
         return name in self.names
 
     def col(self, name: str) -> np.ndarray:
-        """One column by name (KeyError naming it if the log has no such column)."""
+        """One column by name.
+
+        Raises:
+            StorageError: the log has no such column (a log written before that column existed).
+        """
         try:
             return self.values[:, self.names.index(name)]
         except ValueError:
-            raise KeyError(f"the run log has no column {name!r}") from None
+            raise StorageError(
+                f"the run log {self.run_id} has no column {name!r} (recorded by an older version?)"
+            ) from None
 
     def cols(self, names: Sequence[str]) -> np.ndarray:
         """Several columns, rows x len(names)."""
