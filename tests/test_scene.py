@@ -313,3 +313,15 @@ def test_translation_dropdown_and_api_field_select_the_force_translation(robot, 
     assert session.controller.config.vft_translation == "displacement"
     assert session.snapshot().vft_translation == "displacement"
     assert scene.gui.on_translation_changed("teleport") is None  # unknown names are not sent
+
+
+def test_metrics_say_why_a_held_trajectory_keeps_an_error(session: LiveSession) -> None:
+    from app.server.protocol import PlayTrajectory
+    from app.server.scene.gui import HOLD_HINT, metrics_text
+
+    assert "trajectory on" in metrics_text(session) and HOLD_HINT not in metrics_text(session)
+    session.submit(PlayTrajectory(False))
+    for _ in range(20):
+        session.tick()
+    text = metrics_text(session)
+    assert "trajectory held" in text and HOLD_HINT in text

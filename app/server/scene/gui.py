@@ -504,10 +504,12 @@ def metrics_text(session: SessionAPI) -> str:
         f"| estimated L / R | {m['estimated_n'][0]:.1f} / {m['estimated_n'][1]:.1f} N |",
         f"| loop | {loop['rate_hz']:.0f} Hz, lag p50 {loop['lag_p50_ms']:.2f} / p99 {loop['lag_p99_ms']:.2f} ms |",
         f"| overruns | {loop['overruns']:.0f} |",
-        f"| state | {'paused' if m['paused'] else 'running'}, trajectory {'on' if m['playing'] else 'off'} |",
+        f"| state | {'paused' if m['paused'] else 'running'}, trajectory {'on' if m['playing'] else 'held'} |",
         f"| safety stop | {'**ACTIVE**' if m['safety_stop'] else 'no'} |",
         f"| recording | {m['recording'] or '-'} |",
     ]
+    if not m["playing"]:
+        lines.append(f"\n*Trajectory held at task time {m['traj_t_s']:.2f} s.* {HOLD_HINT}\n")
     events = session.recent_events(EVENTS_SHOWN)
     if events:
         lines.append("\n**Last events**\n")
