@@ -15,5 +15,5 @@ subpackages = [f"app.{name}.{p}" for name in DATA_FOLDERS for p in find_namespac
 setup(
     packages=[*find_packages(include=["app", "app.*"]), *data_packages, *subpackages],
     package_dir=data_packages,
-    package_data={"app": ["py.typed"], **{package: ["**/*"] for package in data_packages}},
+    package_data={"app": ["py.typed", "specs/*.toml"], **{package: ["**/*"] for package in data_packages}},
 )

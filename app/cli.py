@@ -1,4 +1,4 @@
-"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve."""
+"""The command line (contracts in DESIGN.md): learn, experiment, table, bench, serve, sweep."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from app.control import ControllerConfig
+    from app.family import LoadCMP
 
 from app.control.config import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS
 from app.errors import BimanualCmpError
 from app.robot import DEFAULT_LOAD_KG, MAX_LOAD_KG
-from app.sim import PushProfile
+from app.sim import PushProfile, SensorConfig
 from app.trajectory import TaskSpec
 
 #: The defaults of a scripted push (the paper's experiment).
@@ -58,6 +59,16 @@ def direction(text: str) -> tuple[float, float, float]:
     return (x, y, z)
 
 
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
 def port(text: str) -> int:
     try:
         value = int(text)
@@ -73,6 +84,14 @@ def load_kg(text: str) -> float:
     if value > MAX_LOAD_KG:
         raise argparse.ArgumentTypeError(f"{text!r} is beyond {MAX_LOAD_KG:g} kg")
     return value
+
+
+def load_list(text: str) -> list[float]:
+    """argparse type: comma-separated loads [kg], e.g. 0.5,1.5,3,4 (each as --load takes it), at least two."""
+    loads = [load_kg(part.strip()) for part in text.split(",")]
+    if len(set(loads)) < 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: a family needs at least two different loads")
+    return loads
 
 
 def add_push_arguments(p: argparse.ArgumentParser) -> None:
@@ -111,9 +130,48 @@ def add_push_arguments(p: argparse.ArgumentParser) -> None:
         "--vft-translation",
         choices=VFT_TRANSLATIONS,
         default=None,
-        help="what tau_vft copies onto the other arm: the estimated force (the paper) or the TCP displacement",
+        help="what tau_vft copies onto the other arm: the estimated force (the paper), the TCP displacement, "
+        "or the displacement of a pure TCP force with the absolute orientation held (aligned)",
     )
     p.add_argument("--k-rel-rot", type=nonnegative_float, default=None, help="relative orientation gain [Nm/rad]")
+    p.add_argument(
+        "--torque-noise",
+        type=nonnegative_float,
+        default=0.0,
+        help="torque sensor noise, std per joint [Nm] (default 0)",
+    )
+    p.add_argument(
+        "--torque-bias", type=finite_float, default=0.0, help="torque sensor bias, per joint [Nm] (default 0)"
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=positive_float,
+        default=None,
+        help="control rate [Hz]: 1000 divided by a whole number, e.g. 500 (the paper's); default every physics tick",
+    )
+
+
+def realism_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> tuple[SensorConfig, float | None]:
+    """The torque sensors and the control rate the flags ask for, checked before anything runs."""
+    from app.errors import InputError
+    from app.experiment import control_decimation
+
+    try:
+        sensor = SensorConfig(noise_std_nm=args.torque_noise, bias_nm=args.torque_bias)
+        if args.rate_hz is not None:
+            control_decimation(args.rate_hz, physics_dt_s())
+    except InputError as exc:
+        parser.error(str(exc))
+    return sensor, args.rate_hz
+
+
+def physics_dt_s() -> float:
+    """The plant's time step [s], as the scene model declares it (read without building the robot)."""
+    import mujoco
+
+    from app.robot import SCENE_PATH
+
+    return float(mujoco.MjModel.from_xml_path(str(SCENE_PATH)).opt.timestep)
 
 
 def controller_config_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) -> ControllerConfig:
@@ -143,6 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--load", type=load_kg, nargs="+", default=[DEFAULT_LOAD_KG], help=f"loads [kg] (default {DEFAULT_LOAD_KG:g})"
     )
+    p.add_argument(
+        "--loads",
+        type=load_list,
+        default=None,
+        help="a family of loads, e.g. 0.5,1.5,3,4 [kg]: other loads in their range are then generalized by GPR",
+    )
     p.add_argument("--out", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
     p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
 
@@ -160,17 +224,106 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--ticks", type=int, default=5000, help="ticks to time (default 5000)")
     p.add_argument("--server", action="store_true", help="load-test a live server instead (loopback only)")
+    p.add_argument("--sweep", action="store_true", help="time the sweep engines instead: cases/s on 1 and 2 workers")
+    p.add_argument("--cases", type=positive_int, default=64, help="with --sweep: cases timed per run (default 64)")
     p.add_argument("--clients", type=int, default=4, help="with --server: scene clients (default 4)")
     p.add_argument("--rate", type=positive_float, default=50.0, help="with --server: API requests/s (default 50)")
     p.add_argument("--seconds", type=positive_float, default=20.0, help="with --server: duration (default 20)")
+    p.add_argument(
+        "--browsers", type=int, default=0, help="with --server: headless Chromium pages showing the scene (default 0)"
+    )
 
-    p = sub.add_parser("serve", help="the live demo")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=port, default=8000)
-    p.add_argument("--viser-port", type=port, default=8080)
-    p.add_argument("--data", default=None)
-    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+    from app.sweep.engines import ENGINES
+
+    p = sub.add_parser("sweep", help="a grid of experiments from a TOML spec, on a process pool or Dask; resumable")
+    p.add_argument("spec", help="the spec (TOML; see README), or builtin:NAME, e.g. builtin:table_grid")
+    p.add_argument("--out", required=True, help="results folder; run again into it to resume")
+    p.add_argument("--engine", choices=ENGINES, default="local", help="local process pool (default) or Dask")
+    p.add_argument("--workers", type=positive_int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--scheduler", default=None, help="with --engine dask: an existing scheduler, tcp://host:8786")
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    add_serve_parser(sub)
     return parser
+
+
+# -- serve -----------------------------------------------------------------------------------------
+def bind_host(text: str) -> str:
+    """argparse type: an address to bind (a name or an IP literal, no port or scheme)."""
+    if not text or any(c in text for c in "/ @?#") or len(text) > 253:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a host name or address")
+    return text
+
+
+def allowed_host(text: str) -> str:
+    """argparse type: a host name the Host header may carry."""
+    name = bind_host(text).lower()
+    if name in ("*", "0.0.0.0", "::"):
+        raise argparse.ArgumentTypeError(f"{text!r}: name each host; wildcards are not allowed")
+    return name
+
+
+def token_text(text: str) -> str:
+    """argparse type: a token of at least 8 printable characters without spaces."""
+    if len(text) < 8 or not text.isprintable() or any(c.isspace() for c in text) or ";" in text:
+        raise argparse.ArgumentTypeError("the token must be at least 8 printable characters without spaces or ';'")
+    return text
+
+
+def add_serve_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    from app.server.runlog import MIB, RunLimits
+    from app.server.security import TOKEN_ENV
+
+    d = RunLimits()
+    p = sub.add_parser(
+        "serve",
+        help="the live demo",
+        description="The live demo: landing page, API and 3D scene (under /scene), all on --port.",
+    )
+    p.add_argument("--host", type=bind_host, default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=port, default=8000, help="the one port a browser uses (default 8000)")
+    p.add_argument(
+        "--viser-port", type=port, default=8080, help="internal port of the scene server, on 127.0.0.1 (default 8080)"
+    )
+    p.add_argument("--data", default=None, help="data folder (default $BIMANUAL_CMP_DATA or ./data)")
+    p.add_argument("--redundant", action="store_true", help="7-joint arms (joint 3 unlocked)")
+    p.add_argument(
+        "--load",
+        type=load_kg,
+        default=DEFAULT_LOAD_KG,
+        help=f"load per arm [kg] (default {DEFAULT_LOAD_KG:g}); generalized by GPR if not learned (learn --loads)",
+    )
+    p.add_argument(
+        "--token",
+        type=token_text,
+        default=None,
+        help=f"token every request needs (default ${TOKEN_ENV}; generated when --host is not loopback)",
+    )
+    p.add_argument(
+        "--allow-host",
+        type=allowed_host,
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a further name the Host header may carry (repeatable)",
+    )
+    p.add_argument(
+        "--run-max-mb", type=positive_float, default=d.max_bytes / MIB, help="a recording ends at this size [MiB]"
+    )
+    p.add_argument(
+        "--run-max-s", type=positive_float, default=d.max_duration_s, help="a recording ends after this long [s]"
+    )
+    p.add_argument(
+        "--run-min-free-mb",
+        type=nonnegative_float,
+        default=d.min_free_bytes / MIB,
+        help="a recording needs this much free space to start [MiB]",
+    )
+    p.add_argument("--runs-keep", type=positive_int, default=d.keep_runs, help="keep at most this many runs")
+    p.add_argument(
+        "--runs-keep-mb", type=positive_float, default=d.keep_bytes / MIB, help="keep at most this much of runs [MiB]"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -206,12 +359,25 @@ def push_from_args(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
         parser.error(str(exc))
 
 
+def check_output_folder(out: str, parser: argparse.ArgumentParser) -> None:
+    """--out must be a folder this user can write (created if missing); exit 2 with a message if not."""
+    from pathlib import Path
+
+    from app.cmp.store import writable_folder
+    from app.errors import StorageError
+
+    try:
+        writable_folder(Path(out), "output folder")
+    except StorageError as exc:
+        parser.error(f"--out {out}: {exc}")
+
+
 def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from tqdm import tqdm
 
     from app.learning import load_or_learn
 
-    for load in args.load:
+    for load in args.loads or args.load:
         with tqdm(total=100, desc=f"learning CMP for {load:.2f} kg", unit="%") as bar:
 
             def progress(k: int, n: int, bar: tqdm = bar) -> None:
@@ -227,15 +393,39 @@ def cmd_learn(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+def describe_generalized(load: float, chosen: LoadCMP) -> str:
+    """The line that tells a user a load's CMP was generalized, not learned."""
+    loads = ", ".join(f"{m:g}" for m in chosen.training_loads_kg)
+    return (
+        f"no CMP learned for {load:g} kg: using the CMP generalized by GPR from the CMPs learned for {loads} kg "
+        f"(largest predicted standard deviation of a torque weight: {chosen.torque_std_nm:.3g} Nm)"
+    )
+
+
 def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.experiment import run_experiment
-    from app.learning import load_or_learn
+    from app.family import cmp_for_load
 
     push = push_from_args(args, parser)
     config = controller_config_from_args(args, parser)
-    robot, cmp, _ = load_or_learn(args.load, args.redundant, folder=args.data)
-    result, _, _ = run_experiment(robot, cmp, args.variant, push, config)
-    result.update(load_kg=args.load, redundant=args.redundant, vft_translation=config.vft_translation)
+    sensor, rate_hz = realism_from_args(args, parser)
+    robot, chosen = cmp_for_load(args.load, args.redundant, args.data)
+    if chosen.generalized:
+        print(describe_generalized(args.load, chosen), file=sys.stderr)
+    result, _, _ = run_experiment(robot, chosen.cmp, args.variant, push, config, sensor=sensor, rate_hz=rate_hz)
+    result.update(
+        cmp_source="generalized" if chosen.generalized else "learned",
+        gpr_training_loads_kg=list(chosen.training_loads_kg) if chosen.generalized else None,
+        gpr_torque_std_nm=chosen.torque_std_nm,
+    )
+    result.update(
+        load_kg=args.load,
+        redundant=args.redundant,
+        vft_translation=config.vft_translation,
+        torque_noise_nm=sensor.noise_std_nm,
+        torque_bias_nm=sensor.bias_nm,
+        rate_hz=rate_hz if rate_hz is not None else 1.0 / physics_dt_s(),
+    )
     print_result(result, args.json)
     return 0
 
@@ -247,20 +437,15 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if push is None:
         parser.error("the table needs a push: --push-peak must be > 0")
     config = controller_config_from_args(args, parser)
-    from pathlib import Path
-
-    from app.cmp.store import writable_folder
-    from app.errors import StorageError
-
-    try:
-        writable_folder(Path(args.out), "output folder")
-    except StorageError as exc:
-        parser.error(f"--out {args.out}: {exc}")
-    paths = write_table(args.out, push, args.load, args.data, config, args.redundant)
+    check_output_folder(args.out, parser)
+    sensor, rate_hz = realism_from_args(args, parser)
+    paths = write_table(args.out, push, args.load, args.data, config, args.redundant, sensor, rate_hz)
     if args.grid:
         from app.grid import run_grid
 
-        paths += run_grid(args.out, args.load, args.data)
+        grid_paths = run_grid(args.out, args.load, args.data)
+        print(grid_paths[0].read_text())  # grid.md: the tallies the README quotes
+        paths += grid_paths
     for p in paths:
         print(p)
     return 0
@@ -269,14 +454,21 @@ def cmd_table(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from app.bench import run_bench
 
+    if args.sweep:
+        from app.sweep.bench import run_sweep_bench
+
+        print_result(run_sweep_bench(args.cases), args.json)
+        return 0
     if args.server:
-        from app.loadtest import MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
+        from app.loadtest import MAX_BROWSERS, MAX_CLIENTS, MAX_RATE_HZ, MAX_SECONDS, run_server_bench
 
         if not 1 <= args.clients <= MAX_CLIENTS:
             parser.error(f"--clients must be in [1, {MAX_CLIENTS}]")
         if args.rate > MAX_RATE_HZ or not 5.0 <= args.seconds <= MAX_SECONDS:
             parser.error(f"--rate must be at most {MAX_RATE_HZ:g} and --seconds in [5, {MAX_SECONDS:g}]")
-        print_result(run_server_bench(args.clients, args.rate, args.seconds), args.json)
+        if not 0 <= args.browsers <= MAX_BROWSERS:
+            parser.error(f"--browsers must be in [0, {MAX_BROWSERS}]")
+        print_result(run_server_bench(args.clients, args.rate, args.seconds, browsers=args.browsers), args.json)
         return 0
     if not 100 <= args.ticks <= 1_000_000:
         parser.error("--ticks must be in [100, 1000000]")
@@ -285,11 +477,49 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from app.server.app import serve
+    from app.server.app import ServeOptions, serve
+    from app.server.runlog import MIB, RunLimits
 
     if args.port == args.viser_port:
         parser.error("--port and --viser-port must differ")
-    return serve(args.host, args.port, args.viser_port, args.data, args.redundant)
+    limits = RunLimits(
+        max_bytes=int(args.run_max_mb * MIB),
+        max_duration_s=args.run_max_s,
+        min_free_bytes=int(args.run_min_free_mb * MIB),
+        keep_runs=args.runs_keep,
+        keep_bytes=int(args.runs_keep_mb * MIB),
+    )
+    options = ServeOptions(
+        host=args.host,
+        port=args.port,
+        viser_port=args.viser_port,
+        data=args.data,
+        redundant=args.redundant,
+        token=args.token,
+        allow_hosts=tuple(args.allow_host),
+        limits=limits,
+        load_kg=args.load,
+    )
+    return serve(options)
+
+
+def cmd_sweep(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from app.sweep.run import run_sweep
+    from app.sweep.spec import load_spec
+
+    if args.scheduler is not None and args.engine != "dask":
+        parser.error("--scheduler needs --engine dask")
+    if args.scheduler is not None and args.workers is not None:
+        parser.error("--workers sizes a LocalCluster; the cluster at --scheduler has its own workers")
+    spec = load_spec(args.spec)
+    check_output_folder(args.out, parser)
+    try:
+        result = run_sweep(spec, args.out, args.engine, args.workers, args.scheduler, args.data)
+    except KeyboardInterrupt:
+        print(f"interrupted: the finished cases are kept in {args.out}; run again to resume", file=sys.stderr)
+        return 130
+    print_result(result, args.json)
+    return 0
 
 
 COMMANDS = {
@@ -298,4 +528,5 @@ COMMANDS = {
     "table": cmd_table,
     "bench": cmd_bench,
     "serve": cmd_serve,
+    "sweep": cmd_sweep,
 }

@@ -57,27 +57,31 @@ HUNG_S = 5.0
 MAX_RESTARTS = 3
 RESTART_WINDOW_S = 60.0
 PR_SET_PDEATHSIG = 1
+#: The loop process asks for this niceness (a higher priority than normal processes). Only granted
+#: with CAP_SYS_NICE (or a raised RLIMIT_NICE); otherwise it keeps the normal priority, and the web
+#: side still runs nicer than it (app.server.app.WEB_NICE).
+LOOP_NICE = -5
 
 log = logging.getLogger(__name__)
 
 
-class _ParentGone(SystemExit):
-    """Raised in the child by SIGTERM (its parent died, or someone asked it to end)."""
+#: Set in the child by SIGTERM (its parent died, or someone asked it to end); the publishing loop
+#: checks it at least every PUBLISH_S. A flag, not an exception: it must not cut a shutdown short.
+_terminate = threading.Event()
 
 
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
-    raise _ParentGone(0)
+    _terminate.set()
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """In a child: get SIGTERM when the parent's spawning thread dies; exit now if it is already gone."""
+def die_with_parent(parent_pid: int) -> bool:
+    """In a child: get SIGTERM when the parent's spawning thread dies; False if the parent is already gone."""
     libc_name = ctypes.util.find_library("c")
     if libc_name is not None:
         libc = ctypes.CDLL(libc_name, use_errno=True)
         if libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
             log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d); relying on parent polling", ctypes.get_errno())
-    if os.getppid() != parent_pid:  # died before prctl took effect
-        raise _ParentGone(0)
+    return os.getppid() == parent_pid  # it may have died before prctl took effect
 
 
 def _child(
@@ -94,11 +98,8 @@ def _child(
     signal.signal(signal.SIGTERM, _on_sigterm)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the server stops us
     out.cancel_join_thread()  # exiting never waits for the pipe to drain
-    try:
-        die_with_parent(parent_pid)
+    if die_with_parent(parent_pid):
         _serve_loop(cmp_path, runs_folder, load_kg, redundant, limits, parent_pid, commands, out)
-    except _ParentGone:
-        pass
     os._exit(0)  # skip multiprocessing's exit handlers: nothing may block the exit
 
 
@@ -115,6 +116,7 @@ def _serve_loop(
     from app.cmp import CMP
     from app.server.session import LiveSession
 
+    raise_priority()
     robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
     cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
     session = LiveSession(robot, cmp, RunStore(Path(runs_folder), limits), limits=limits)
@@ -124,8 +126,9 @@ def _serve_loop(
     reason = "stopped"
     try:
         while True:
-            if os.getppid() != parent_pid:
-                reason = "the server process died"
+            if os.getppid() != parent_pid or _terminate.is_set():
+                orphan = os.getppid() != parent_pid
+                reason = "the server process died" if orphan else "SIGTERM (the server died or ended it)"
                 return
             deadline = time.monotonic() + PUBLISH_S
             while (left := deadline - time.monotonic()) > 0:
@@ -150,11 +153,16 @@ def _serve_loop(
                 sent_event = events[-1].seq if events else sent_event
                 sent_result = results[-1].seq if results else sent_result
             n += 1
-    except _ParentGone:
-        reason = "the server process died"
-        raise
     finally:
         session.stop(reason)
+
+
+def raise_priority() -> None:
+    """Ask for LOOP_NICE for this thread and the threads it starts (the 1 kHz loop among them)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICE)
+    except OSError as exc:  # not permitted: the normal priority
+        log.info("the loop process keeps the normal priority (%s)", exc.strerror)
 
 
 class _Stats:
@@ -197,6 +205,7 @@ class SessionProcess:
         self._restarts: list[float] = []
         self._failed: str | None = None
         self._restarting = False
+        self._published = False
         self.restart_count = 0
 
     # -- lifecycle ---------------------------------------------------------------------------------
@@ -227,7 +236,7 @@ class SessionProcess:
         if self._failed is not None:
             return LoopHealth(False, "failed", self._failed, None)
         alive = self._proc is not None and self._proc.is_alive()
-        if not alive and self._restarting:
+        if self._restarting or (alive and not self._published):
             return LoopHealth(False, "restarting", "the control loop died and is being restarted", None)
         last = float(self.stats.last.get("last_tick_monotonic", 0.0))
         return loop_health(alive, last, time.monotonic())
@@ -258,14 +267,16 @@ class SessionProcess:
     def _supervise(self) -> None:
         """Spawn, read, watch, restart (the thread the child's PR_SET_PDEATHSIG is tied to)."""
         while not self._stopping.is_set():
+            self._published = False
+            self.stats.last = {}
             proc, commands, out = self._spawn()
             self._proc = proc
-            self._restarting = False
             cause = self._read_until_gone(proc, out)
             if cause is None:  # asked to stop
                 self._shutdown(proc, commands)
                 return
             self._restarting = True
+            self._sender.target = None  # nothing more for the dead child's queue (submit refuses meanwhile)
             self._after_death(proc, cause)
             if self._failed is not None:
                 return
@@ -293,6 +304,8 @@ class SessionProcess:
     def _take(self, message: Published) -> None:
         self._snapshot = message.snapshot
         self.stats.last = message.loop
+        self._published = True
+        self._restarting = False
         self._last_publish = time.monotonic()
         for e in message.events:
             self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
@@ -333,9 +346,11 @@ class SessionProcess:
 
     # -- the LiveSession interface -----------------------------------------------------------------
     def submit(self, command: Command) -> int:
-        """Forward a command to the child; returns its sequence number (see LiveSession.submit)."""
-        if self._sender.target is None:
-            raise InputError("the control process is not running")
+        """Forward a command to the child; returns its sequence number (see LiveSession.submit).
+
+        Raises:
+            InputError: the queue is full, or there is no child (it is being restarted).
+        """
         return self._sender.send(command)
 
     def result(self, seq: int) -> CommandResult | None:

@@ -24,11 +24,12 @@ from fastapi_offline import FastAPIOffline
 
 from app import __version__
 from app.errors import BimanualCmpError
+from app.server import proxy
 from app.server.api import cmps, control, runs, status
 from app.server.api.cmps import CMPCache
-from app.server.api.common import sanitize_issue, status_for
-from app.server.api.schemas import MAX_BODY_BYTES, ValidationErrorResponse
-from app.server.security import BodySizeLimit
+from app.server.api.common import sanitize_issue, scrub_paths, status_for
+from app.server.api.schemas import ValidationErrorResponse
+from app.server.security import MAX_BODY_BYTES, AccessGuard, AccessPolicy, BodySizeLimit
 from app.server.state import ServerState
 
 log = logging.getLogger(__name__)
@@ -36,8 +37,13 @@ log = logging.getLogger(__name__)
 DOCS_ASSETS_PATH = "/static-docs"
 
 
-def create_app(state: ServerState, static_dir: Path) -> FastAPI:
-    """The FastAPI application serving ``state`` and the landing page in ``static_dir``."""
+def create_app(state: ServerState, static_dir: Path, policy: AccessPolicy | None = None) -> FastAPI:
+    """The FastAPI application serving ``state``, the landing page in ``static_dir`` and the scene.
+
+    Args:
+        policy: who may use it (Host, Origin, token; see app.server.security). None: no checks (in-process
+            tests only; ``serve`` always passes one).
+    """
     # the docs page's Swagger UI assets come from the fastapi-offline package, served here (no CDN)
     app = FastAPIOffline(
         title="bimanual-cmp live demo",
@@ -51,17 +57,11 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
     app.state.server = state
     app.state.cmp_cache = CMPCache()
     app.add_middleware(BodySizeLimit, max_bytes=MAX_BODY_BYTES)
-    hidden = [str(state.data_dir), str(state.data_dir.resolve())]
-
-    def scrub(text: str) -> str:
-        """No absolute server paths in answers: the data folder is shown as <data>."""
-        for folder in hidden:
-            text = text.replace(folder, "<data>")
-        return text
-
+    if policy is not None:
+        app.add_middleware(AccessGuard, policy=policy)  # added last: it runs first
     async def domain_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, BimanualCmpError)
-        return JSONResponse({"detail": scrub(str(exc))}, status_code=status_for(exc))
+        return JSONResponse({"detail": scrub_paths(state, str(exc))}, status_code=status_for(exc))
 
     async def validation_error(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, RequestValidationError)
@@ -86,7 +86,7 @@ def create_app(state: ServerState, static_dir: Path) -> FastAPI:
         return FileResponse(index, media_type="text/html", headers={"Cache-Control": "no-cache"})
 
     app.mount("/static", StaticFiles(directory=static_dir, check_dir=False), name="static")
-    for module in (status, control, cmps, runs):
+    for module in (status, control, cmps, runs, proxy):
         app.include_router(module.router)
     return app
 

@@ -2,13 +2,13 @@
 
 Request bodies are strict: unknown fields, NaN/inf, ``true`` for a number and ``"25"`` for a number
 are refused (422). The gain models are derived from app.control.Gains and its GAIN_LIMITS, the
-variant and translation names from VARIANTS and VftTranslation: each is written once.
+variant and translation names from VARIANTS and VFT_TRANSLATIONS: each is written once.
 """
 
 from __future__ import annotations
 
 from dataclasses import fields
-from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import (
     BaseModel,
@@ -23,14 +23,13 @@ from pydantic import (
     model_validator,
 )
 
-from app.control import GAIN_LIMITS, VARIANTS, Gains, VftTranslation
+from app.control import GAIN_LIMITS, VARIANTS, VFT_TRANSLATIONS, Gains, VftTranslation
 from app.robot import ARMS
 from app.server.columns import DEFAULT_DECIMATION
 from app.server.runlog import RUN_ID_PATTERN
+from app.server.security import MAX_BODY_BYTES
 from app.sim import PushProfile
 
-#: Largest request body accepted, for every request [bytes].
-MAX_BODY_BYTES = 16 * 1024
 #: Bounds that keep request numbers physical (PushProfile checks the rest with its own messages).
 MAX_PUSH_START_S = 600.0
 MAX_DIRECTION_COMPONENT = 1e6
@@ -43,7 +42,6 @@ else:
     ArmName = Literal[ARMS]
 #: The experiment's push defaults (the API's start is relative to now, so it defaults to 0).
 PUSH_DEFAULTS = PushProfile()
-TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
 RunIdText = Annotated[StrictStr, Field(max_length=64, pattern=RUN_ID_PATTERN.pattern, description="a run id")]
 
 
@@ -160,7 +158,7 @@ class StateResponse(BaseModel):
     safety_stop: bool
     switches: SwitchesModel
     variant: str | None = Field(description="the paper's variant these switches form, if any")
-    vft_translation: str = Field(description="what tau_vft copies: force (the paper) or displacement")
+    vft_translation: str = Field(description=f"what tau_vft copies: one of {', '.join(VFT_TRANSLATIONS)}")
     gains: GainsModel
     recording: str | None = Field(description="id of the run being recorded")
     e_abs_m: float = Field(description="|absolute position error|")

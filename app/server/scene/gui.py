@@ -16,13 +16,13 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, get_args
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 from viser import uplot
 
-from app.control import GAIN_LIMITS, TERM_HELP, Gains, Switches, VftTranslation, variant_of
+from app.control import GAIN_LIMITS, TERM_HELP, VFT_TRANSLATIONS, Gains, Switches, variant_of
 from app.errors import BimanualCmpError, InputError
 from app.robot import ARMS
 from app.server.export import RunTable, figure_png, mcap_bytes
@@ -54,9 +54,8 @@ PLOT_SECONDS = 10.0
 USER_EDIT_HOLD_S = 0.5
 EVENTS_SHOWN = 5
 SWITCH_NAMES = tuple(Switches._fields)
-TRANSLATIONS: tuple[str, ...] = get_args(VftTranslation)
-#: The gains with a slider; label, range and step are app.control.GAIN_LIMITS'.
-GAIN_SLIDERS: tuple[str, ...] = ("K_q_nm_per_rad", "K_abs_pos_n_per_m", "K_rel_pos_n_per_m", "K_rel_rot_nm_per_rad")
+#: The gains with a slider; range, step and label are app.control.GAIN_LIMITS'.
+GAIN_SLIDERS = ("K_q_nm_per_rad", "K_abs_pos_n_per_m", "K_rel_pos_n_per_m", "K_rel_rot_nm_per_rad")
 PLOT_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#2ca02c")
 #: The paper's perturbation (app.experiment.PushProfile's defaults: 20 N on the left TCP along +y), at once.
 PAPER_PUSH = replace(PushProfile(), start_s=0.0)
@@ -120,7 +119,7 @@ class SceneGui:
 
     # -- building ----------------------------------------------------------------------------------
     def build_status(self, gui: viser.GuiApi) -> None:
-        gui.configure_theme(control_layout="collapsible", control_width="medium", show_share_button=False)
+        gui.configure_theme(control_width="medium", show_share_button=False)
         self.gui_status = gui.add_markdown(self.status_text(), order=0)
         self.gui_progress = gui.add_progress_bar(100 * self._state.learning_progress, animated=True, order=1)
 
@@ -132,7 +131,9 @@ class SceneGui:
                 box = gui.add_checkbox(name, bool(getattr(snap.switches, name)), hint=TERM_HELP[name])
                 box.on_update(self._switch_callback(name))
                 self.gui_switches[name] = box
-            self.gui_translation = gui.add_dropdown("tau_vft copies", TRANSLATIONS, initial_value=snap.vft_translation)
+            self.gui_translation = gui.add_dropdown(
+                "tau_vft copies", VFT_TRANSLATIONS, initial_value=snap.vft_translation
+            )
             self._good["translation"] = snap.vft_translation
 
             @self.gui_translation.on_update
@@ -141,9 +142,11 @@ class SceneGui:
 
         with gui.add_folder("Gains", order=20):
             for field in GAIN_SLIDERS:
-                lo, hi, step, label = GAIN_LIMITS[field]
-                value = float(np.clip(getattr(snap.gains, field), lo, hi))
-                slider = gui.add_slider(label, min=lo, max=hi, step=step, initial_value=value)
+                limit = GAIN_LIMITS[field]
+                value = float(np.clip(getattr(snap.gains, field), limit.low, limit.high))
+                slider = gui.add_slider(
+                    limit.label, min=limit.low, max=limit.high, step=limit.step, initial_value=value
+                )
                 slider.on_update(self._gain_callback(field))
                 self.gui_gains[field] = slider
         with gui.add_folder("Run", order=30):
@@ -255,7 +258,7 @@ class SceneGui:
         session = self._state.session
         if session is None or self._in_sync():
             return None
-        if translation not in TRANSLATIONS:
+        if translation not in VFT_TRANSLATIONS:
             self._restore(getattr(self, "gui_translation", None), self._good.get("translation"))
             return None
         self._good["translation"] = translation
