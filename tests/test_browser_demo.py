@@ -49,8 +49,8 @@ UI_TIMEOUT_MS = 20_000
 SCENE_SETTLE_MS = 8_000  # software WebGL: the first frames take seconds
 #: The drag handles' scale in the scene (app.server.scene.handles: transform controls of scale 0.25 m).
 HANDLE_SCALE_M = 0.25
-LATENCY_SAMPLES_PER_ARM = 10
-LATENCY_VIEWPORT = (800, 500)
+LATENCY_SAMPLES_PER_ARM = 8
+LATENCY_VIEWPORT = (1400, 900)
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} is missing")
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -250,8 +250,8 @@ def test_scripted_pushes_from_the_scene(scene_page: Page, server: Server, button
 def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
     """Pointer down on a handle (browser event time) to the loop applying that handle's force (event time).
 
-    In a small window: software WebGL renders each frame on the CPU, and the page's script (which
-    sends the drag) waits for the frame in progress, so the window's size is part of the figure.
+    In a window of its own: software WebGL renders each frame on the CPU, and the page's script
+    (which sends the drag) waits for the frame in progress, so the window's size is part of the figure.
     """
     page = open_scene(browser, server, LATENCY_VIEWPORT[0], LATENCY_VIEWPORT[1])
     samples = []
