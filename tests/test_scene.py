@@ -315,6 +315,18 @@ def test_translation_dropdown_and_api_field_select_the_force_translation(robot, 
     assert scene.gui.on_translation_changed("teleport") is None  # unknown names are not sent
 
 
+def test_metrics_say_why_a_held_trajectory_keeps_an_error(session: LiveSession) -> None:
+    from app.server.protocol import PlayTrajectory
+    from app.server.scene.gui import HOLD_HINT, metrics_text
+
+    assert "trajectory on" in metrics_text(session) and HOLD_HINT not in metrics_text(session)
+    session.submit(PlayTrajectory(False))
+    for _ in range(20):
+        session.tick()
+    text = metrics_text(session)
+    assert "trajectory held" in text and HOLD_HINT in text
+
+
 # -- a client cannot break the others --------------------------------------------------------------
 def test_handle_stiffness_is_per_client_and_refuses_non_finite_values(
     session: LiveSession, state: ServerState, sent: list[Command]
