@@ -247,6 +247,7 @@ def test_scripted_pushes_from_the_scene(scene_page: Page, server: Server, button
     wait_released(server, "left", 3.0)
 
 
+@pytest.mark.benchmark
 def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
     """Pointer down on a handle (browser event time) to the loop applying that handle's force (event time).
 
