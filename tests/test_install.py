@@ -54,11 +54,24 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     target = Path(run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"]).stdout.strip())
     # the test environment's package folders, with those its .pth files add (pin's cmeel prefix), but
     # neither the checkout (PYTHONPATH, a static editable install) nor the editable install's import hook
-    folders = [p for p in sys.path if p and Path(p).is_dir() and not Path(p).resolve().is_relative_to(REPO.resolve())]
+    folders = [p for p in sys.path if p and Path(p).is_dir() and not is_checkout_source(Path(p))]
     (target / "test-environment.pth").write_text("\n".join(folders) + "\n")
     pip = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--no-index"]
     run([*pip, "--target", str(target), str(src)])
     return python
+
+
+def is_checkout_source(folder: Path) -> bool:
+    """Whether ``folder`` is the checkout's own source rather than a package folder of the environment.
+
+    A venv may live inside the checkout (CI makes ``.ci-venv`` there): its site-packages holds the
+    dependencies and must stay on the path, while the checkout itself must not.
+    """
+    folder = folder.resolve()
+    environment = {Path(sys.prefix).resolve(), Path(sys.base_prefix).resolve()}
+    if any(folder.is_relative_to(prefix) for prefix in environment):
+        return False
+    return folder.is_relative_to(REPO.resolve())
 
 
 def clean_env() -> dict[str, str]:
