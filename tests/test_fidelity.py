@@ -15,9 +15,16 @@ import pytest
 from app.cmp import CMP
 from app.cmp.store import cmp_filename
 from app.control import ControllerConfig, Reference, reference_from_cmp
-from app.control.laws import level_torque, swing_component, tcp_force_estimate
+from app.control.laws import (
+    ALIGNED_REACH_SIGMA,
+    level_torque,
+    low_pass,
+    reach_fade,
+    swing_component,
+    tcp_force_estimate,
+)
 from app.errors import InputError
-from app.experiment import Episode, control_decimation, metrics, run_episode
+from app.experiment import TAU_TERM_NAMES, Episode, control_decimation, metrics, run_episode
 from app.family import cmp_for_load, stored_loads
 from app.grid import NO_TRANSLATION, tallies
 from app.kinematics import ArmKinematics
@@ -34,6 +41,9 @@ PUSHES = [
     PushProfile("right", (1.0, -1.0, 1.0), 25.0, 7.0, 4.0),
 ]
 VARIANTS = ("rec", "biman", "vft", "entire")
+#: The option claims more: also at the live demo's 60 N clamp (this push diverged before the copy faded
+#: near a singular posture, and the arms chattered before the copied force was low-passed).
+ALIGNED_PUSHES = [*PUSHES, PushProfile("right", (-1.0, 1.0, 1.0), 60.0, 7.0, 4.0)]
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +93,7 @@ def test_table_one_orderings_hold_on_the_20s_task(runs: Runs, push: PushProfile)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("push", PUSHES, ids=lambda p: f"{p.arm}{p.direction}")
+@pytest.mark.parametrize("push", ALIGNED_PUSHES, ids=lambda p: f"{p.arm}{p.direction}{p.peak_n:g}N")
 def test_the_aligned_translation_beats_biman_on_the_relative_error(runs: Runs, push: PushProfile) -> None:
     aligned, _ = runs.metrics("entire", push, "aligned")
     biman, _ = runs.metrics("biman", push)
@@ -91,6 +101,19 @@ def test_the_aligned_translation_beats_biman_on_the_relative_error(runs: Runs, p
     assert aligned["rel_error_m"] < biman["rel_error_m"]
     assert aligned["abs_error_m"] >= 1.5 * biman["abs_error_m"]  # and the pair stays soft
     assert aligned["other_arm_along_push_m"] > 0.5 * aligned["pushed_arm_along_push_m"] > 0.0
+
+
+@pytest.mark.slow
+def test_the_aligned_translation_does_not_chatter(runs: Runs) -> None:
+    push = PUSHES[0]
+    m, episode = runs.metrics("entire", push, "aligned")
+    tau_vft = episode.tau_terms[:, TAU_TERM_NAMES.index("tau_vft")]
+    # tick-to-tick alternation shows in the second difference; a smooth push leaves hundredths of a Nm
+    alternation_nm = np.abs(tau_vft[2:] - 2.0 * tau_vft[1:-1] + tau_vft[:-2]).max()
+    assert alternation_nm < 0.1
+    estimate_n = np.linalg.norm(episode.wrench_est[:, 0, :3], axis=1)
+    assert estimate_n.max() <= 1.1 * push.peak_n  # the chatter read 33 N for this 20 N push
+    assert abs(m["perturbation_n"] - m["applied_n"]) <= 0.05 * m["applied_n"]
 
 
 @pytest.mark.slow
@@ -133,6 +156,21 @@ def test_level_torque_turns_the_tcp_without_moving_it(rng: np.random.Generator) 
     assert np.allclose(J[:3] @ tau, 0.0, atol=1e-9)
     # ... but a turn along the moment
     assert (J[3:] @ tau) @ m > 0.0
+
+
+def test_low_pass_steps_towards_its_input() -> None:
+    state = np.zeros(2)
+    x = np.array([10.0, -4.0])
+    for _ in range(3):
+        low_pass(state, x, 0.25)
+    assert np.allclose(state, x * (1.0 - 0.75**3))
+
+
+def test_reach_fade_goes_from_one_to_zero_as_the_arm_nears_a_singular_posture() -> None:
+    high, low = ALIGNED_REACH_SIGMA
+    for s_min, expected in ((2.0 * high, 1.0), (0.5 * (high + low), 0.5), (0.5 * low, 0.0)):
+        J = np.diag([0.9, 0.7, 0.6, 0.5, 0.4, s_min])
+        assert reach_fade(J) == pytest.approx(expected)
 
 
 def test_swing_component_drops_the_turn_about_the_hands_line() -> None:

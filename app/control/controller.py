@@ -11,7 +11,15 @@ import numpy as np
 import pinocchio as pin
 
 from app.control.config import ACCEL_CUTOFF_HZ, VFT_TRANSLATIONS, ControllerConfig
-from app.control.laws import ControlTerms, LawParams, TermsTable, TickContext, control_tick, saturate
+from app.control.laws import (
+    ALIGNED_FORCE_CUTOFF_HZ,
+    ControlTerms,
+    LawParams,
+    TermsTable,
+    TickContext,
+    control_tick,
+    saturate,
+)
 from app.control.reference import Reference
 from app.errors import InputError
 from app.kinematics import SIGMA_MIN, ArmKinematics
@@ -42,11 +50,12 @@ class Controller:
         if not (math.isfinite(self.dt_s) and self.dt_s > 0.0):
             raise InputError(f"the control period must be a positive time [s], got {dt_s!r}")
         self._accel_state = np.zeros(1 + 2 * robot.n_q)
+        self._force_state = np.zeros(6)
         self._own = TermsTable.zeros(1, robot.n_q)
         self._own_rows = {s: self._own.row(0)._replace(saturated=s) for s in (False, True)}
         self._table = self._own
         self._params = self._law_params(self.config)
-        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._force_state, self._table)
 
     def _law_params(self, config: ControllerConfig) -> LawParams:
         g, robot, sw = config.gains, self.robot, config.switches
@@ -67,6 +76,7 @@ class Controller:
             robot.armature.astype(float),
             robot.tau_max_nm.astype(float),
             float(1.0 - np.exp(-2.0 * np.pi * ACCEL_CUTOFF_HZ * self.dt_s)),
+            float(1.0 - np.exp(-2.0 * np.pi * ALIGNED_FORCE_CUTOFF_HZ * self.dt_s)),
             float(self.dt_s),
             SIGMA_MIN,
         )
@@ -75,18 +85,19 @@ class Controller:
         """Switch gains, switches or options; takes effect on the next tick."""
         self._params = self._law_params(config)
         self.config = config
-        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._force_state, self._table)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow another reference from the next tick (e.g. one instant held at rest, app.server.hold)."""
         if reference.dt_s != self.dt_s:
             raise InputError(f"the reference's time step {reference.dt_s} s is not the controller's {self.dt_s} s")
         self.reference = reference
-        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._force_state, self._table)
 
     def reset(self) -> None:
         """Forget the acceleration filter's state (call when the plant is reset)."""
         self._accel_state[:] = 0.0
+        self._force_state[:] = 0.0
 
     def step(self, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray) -> ControlTerms:
         """One control tick: measured state in, every torque term out (limits applied to tau_u).
@@ -99,7 +110,7 @@ class Controller:
 
     def _use_table(self, table: TermsTable) -> None:
         self._table = table
-        self._ctx = TickContext(self.reference, self._params, self._accel_state, table)
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._force_state, table)
 
     def step_into(
         self, table: TermsTable, row: int, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray

@@ -58,13 +58,14 @@ DISPLACEMENT_GAIN_MAX = 2.0
 #: The aligned translation's hold (see level_torque): its stiffness on the absolute orientation error
 #: [Nm/rad], its damping on the absolute angular velocity [Nm s/rad], and the largest torque it adds to
 #: one arm [Nm].
-ALIGNED_HOLD_NM_PER_RAD = 25.0
-ALIGNED_HOLD_NMS_PER_RAD = 1.0
-ALIGNED_HOLD_TAU_MAX_NM = 10.0
-#: The hold fades out as the smaller of the arms' TCP Jacobians' smallest singular values falls from the
-#: first to the second of these [J units]: near a singular posture of either arm, the hold made the
-#: two-arm translation loop ring (a probe: the Table I push, the right arm near its elbow singularity).
-ALIGNED_HOLD_FADE_SIGMA = (0.15, 0.10)
+ALIGNED_HOLD_NM_PER_RAD = 100.0
+ALIGNED_HOLD_NMS_PER_RAD = 4.0
+ALIGNED_HOLD_TAU_MAX_NM = 30.0
+#: The aligned translation copies the estimated TCP forces low-passed at this cutoff [Hz] (see aligned_translation).
+ALIGNED_FORCE_CUTOFF_HZ = 10.0
+#: The copy onto an arm fades out as that arm's TCP Jacobian's smallest singular value falls from the
+#: first to the second of these [J units] (reach_fade).
+ALIGNED_REACH_SIGMA = (0.06, 0.03)
 
 
 class LawParams(NamedTuple):
@@ -72,6 +73,7 @@ class LawParams(NamedTuple):
 
     K_q [Nm/rad]; D_q, damping [Nm s/rad], armature [kg m^2], tau_max [Nm] (n_q,); K_task, D_task (12,);
     translation: index into VFT_TRANSLATIONS; accel_alpha: the acceleration filter's step gain [-];
+    force_alpha: the step gain of the aligned translation's force filter [-];
     dt_s: the control period [s].
     """
 
@@ -91,6 +93,7 @@ class LawParams(NamedTuple):
     armature: np.ndarray
     tau_max: np.ndarray
     accel_alpha: float
+    force_alpha: float
     dt_s: float
     sigma_min: float
 
@@ -220,10 +223,10 @@ def swing_component(v: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def singularity_fade(J_1: np.ndarray, J_2: np.ndarray) -> float:
-    """1 away from singular postures, 0 near one of either arm, linear in between (ALIGNED_HOLD_FADE_SIGMA)."""
-    s_min = min(np.linalg.svd(np.ascontiguousarray(J_1))[1][-1], np.linalg.svd(np.ascontiguousarray(J_2))[1][-1])
-    high, low = ALIGNED_HOLD_FADE_SIGMA
+def reach_fade(J_i: np.ndarray) -> float:
+    """1 away from a singular posture of arm i, 0 near one, linear in between (ALIGNED_REACH_SIGMA)."""
+    s_min = np.linalg.svd(np.ascontiguousarray(J_i))[1][-1]
+    high, low = ALIGNED_REACH_SIGMA
     return min(max((s_min - low) / (high - low), 0.0), 1.0)
 
 
@@ -252,6 +255,8 @@ def aligned_translation(
     w_abs: np.ndarray,
     p_reld_world: np.ndarray,
     sigma_min: float,
+    force_state: np.ndarray,
+    force_alpha: float,
 ) -> np.ndarray:
     """The aligned translation: the displacement copy of a pure TCP force, and the pair held level [Nm].
 
@@ -263,7 +268,14 @@ def aligned_translation(
     absolute target orientation by ALIGNED_HOLD_NM_PER_RAD on its error and ALIGNED_HOLD_NMS_PER_RAD on
     the absolute angular velocity, through torques that do not move the TCPs (level_torque), and only
     about the axes that swing the relative target (swing_component): a turn about the hands' line moves
-    no target. The hold fades out near a singular posture of either arm (singularity_fade).
+    no target. (3) The forces copied are the estimates low-passed at ALIGNED_FORCE_CUTOFF_HZ: each arm's
+    estimate errs by its model's inertia times the lag of the filtered acceleration, so through the
+    copy each arm's motion feeds the other's estimate. Near a singular posture, where the pseudo-inverses
+    amplify, that loop exceeded one at the sampling rate and the arms chattered tick by tick (a probe:
+    the Table I push read 33 N for 20 N); a push by a hand has no content up there. (4) The copy onto an
+    arm fades out as that arm nears a singular posture (reach_fade): a 60 N push otherwise displaced the
+    other arm as far as the pushed one went, 0.7 m, into its stretched posture, where it diverged. The
+    hold does not fade: fading it near singular postures lost the claim at 60 N.
 
     Args:
         J_1, J_2: the arms' world-aligned TCP Jacobians (6, n_arm).
@@ -271,18 +283,22 @@ def aligned_translation(
         e_abs_rot: the absolute orientation error (eq. abs_error) [rad]; w_abs: the absolute angular
             velocity [rad/s]; p_reld_world: the desired relative position R_abs p_reld^abs [m].
         sigma_min: the damping threshold of the pseudo-inverses (damped_pinv_solve).
+        force_state (6,): the low-passed forces of both arms [N], updated in place (low_pass).
+        force_alpha: the force filter's step gain [-].
 
     Returns:
         tau_vft (2 n_arm,).
     """
     f_1 = tcp_force_estimate(J_1, dtau_1, sigma_min)
     f_2 = tcp_force_estimate(J_2, dtau_2, sigma_min)
+    low_pass(force_state[:3], f_1, force_alpha)
+    low_pass(force_state[3:], f_2, force_alpha)
+    f_1, f_2 = force_state[:3], force_state[3:]
     m = swing_component(ALIGNED_HOLD_NM_PER_RAD * e_abs_rot - ALIGNED_HOLD_NMS_PER_RAD * w_abs, p_reld_world)
-    m *= singularity_fade(J_1, J_2)
     return np.concatenate(
         (
-            displacement_translation(J_2, J_1, f_2) + level_torque(J_1, m, sigma_min),
-            displacement_translation(J_1, J_2, f_1) + level_torque(J_2, m, sigma_min),
+            reach_fade(J_1) * displacement_translation(J_2, J_1, f_2) + level_torque(J_1, m, sigma_min),
+            reach_fade(J_2) * displacement_translation(J_1, J_2, f_1) + level_torque(J_2, m, sigma_min),
         )
     )
 
@@ -328,6 +344,13 @@ def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 @njit(cache=True)
+def low_pass(state: np.ndarray, x: np.ndarray, alpha: float) -> None:
+    """One step of a first-order low-pass filter: state += alpha (x - state), in place."""
+    for j in range(x.shape[0]):
+        state[j] += alpha * (x[j] - state[j])
+
+
+@njit(cache=True)
 def filtered_acceleration(state: np.ndarray, qd: np.ndarray, alpha: float, dt_s: float) -> np.ndarray:
     """A first-order low-passed finite difference of qd [rad/s^2], updating its state in place.
 
@@ -358,14 +381,17 @@ class TickContext(structref.StructRefProxy):
     the tick costs one argument, not the dozens of arrays inside it).
 
     Fields: ref (the tabulated Reference), par (LawParams), accel_state (see filtered_acceleration),
+    force_state (the aligned translation's filtered forces, see aligned_translation),
     out (the TermsTable the tick writes into).
     """
 
-    def __new__(cls, ref: Reference, par: LawParams, accel_state: np.ndarray, out: TermsTable) -> TickContext:
-        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, out)  # type: ignore[no-any-return]
+    def __new__(
+        cls, ref: Reference, par: LawParams, accel_state: np.ndarray, force_state: np.ndarray, out: TermsTable
+    ) -> TickContext:
+        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, force_state, out)  # type: ignore[no-any-return]
 
 
-structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "out"])
+structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "force_state", "out"])
 
 
 @njit(cache=True)
@@ -447,6 +473,8 @@ def control_tick(
             matvec(np.ascontiguousarray(J[3:6]), qd),
             matvec(pose.R_abs, ref.p_reld_abs[k]),
             par.sigma_min,
+            ctx.force_state,  # type: ignore[attr-defined]
+            par.force_alpha,
         )
     else:
         tau_vft = np.concatenate(
