@@ -100,6 +100,8 @@ def test_the_aligned_translation_beats_biman_on_the_relative_error(runs: Runs, p
     assert not aligned["diverged"]
     assert aligned["rel_error_m"] < biman["rel_error_m"]
     assert aligned["abs_error_m"] >= 1.5 * biman["abs_error_m"]  # and the pair stays soft
+    # the hands do not turn apart (the absolute hold alone gave four times biman's relative turn)
+    assert aligned["rel_rot_error_rad"] < 2.0 * biman["rel_rot_error_rad"]
     assert aligned["other_arm_along_push_m"] > 0.5 * aligned["pushed_arm_along_push_m"] > 0.0
 
 

@@ -253,6 +253,8 @@ def aligned_translation(
     dtau_2: np.ndarray,
     e_abs_rot: np.ndarray,
     w_abs: np.ndarray,
+    e_rel_rot: np.ndarray,
+    w_rel: np.ndarray,
     p_reld_world: np.ndarray,
     sigma_min: float,
     force_state: np.ndarray,
@@ -260,28 +262,32 @@ def aligned_translation(
 ) -> np.ndarray:
     """The aligned translation: the displacement copy of a pure TCP force, and the pair held level [Nm].
 
-    Two things make the paper's relative error grow under the force copy (README, "the relative-error
-    claim"): equal forces displace differently posed (mirrored) arms differently, and the relative
-    target R_abs p_reld turns with the absolute frame, which K_abs,rot barely holds, while the hands do
-    not. So: (1) each arm's push is estimated as a pure TCP force (tcp_force_estimate) and the other arm
-    is displaced as the pushed one was (displacement_translation); (2) both TCPs are held towards the
-    absolute target orientation by ALIGNED_HOLD_NM_PER_RAD on its error and ALIGNED_HOLD_NMS_PER_RAD on
-    the absolute angular velocity, through torques that do not move the TCPs (level_torque), and only
-    about the axes that swing the relative target (swing_component): a turn about the hands' line moves
-    no target. (3) The forces copied are the estimates low-passed at ALIGNED_FORCE_CUTOFF_HZ: each arm's
-    estimate errs by its model's inertia times the lag of the filtered acceleration, so through the
-    copy each arm's motion feeds the other's estimate. Near a singular posture, where the pseudo-inverses
-    amplify, that loop exceeded one at the sampling rate and the arms chattered tick by tick (a probe:
-    the Table I push read 33 N for 20 N); a push by a hand has no content up there. (4) The copy onto an
-    arm fades out as that arm nears a singular posture (reach_fade): a 60 N push otherwise displaced the
-    other arm as far as the pushed one went, 0.7 m, into its stretched posture, where it diverged. The
-    hold does not fade: fading it near singular postures lost the claim at 60 N.
+    Two things make the paper's relative error grow under the force copy (README, "the relative-error claim"):
+    equal forces displace differently posed (mirrored) arms differently, and the relative target R_abs p_reld
+    turns with the absolute frame, which K_abs,rot barely holds, while the hands do not. So: (1) each arm's push
+    is estimated as a pure TCP force (tcp_force_estimate) and the other arm is displaced as the pushed one was
+    (displacement_translation); (2) both TCPs are held towards the absolute target orientation by
+    ALIGNED_HOLD_NM_PER_RAD on its error and ALIGNED_HOLD_NMS_PER_RAD on the absolute angular velocity, through
+    torques that do not move the TCPs (level_torque), and only about the axes that swing the relative target
+    (swing_component): a turn about the hands' line moves no target. The hands' relative orientation is held
+    with the same gains, half on each hand and in opposite senses (e_rel_rot, w_rel): the absolute hold alone
+    let the mirrored hands turn apart (0.53 rad at the Table I push, against biman's 0.13). (3) The forces
+    copied are the estimates low-passed at ALIGNED_FORCE_CUTOFF_HZ: each arm's estimate errs by its model's
+    inertia times the lag of the filtered acceleration, so through the copy each arm's motion feeds the other's
+    estimate. Near a singular posture, where the pseudo-inverses amplify, that loop exceeded one at the sampling
+    rate and the arms chattered tick by tick (a probe: the Table I push read 33 N for 20 N); a push by a hand
+    has no content up there. (4) The copy onto an arm fades out as that arm nears a singular posture
+    (reach_fade): a 60 N push otherwise displaced the other arm as far as the pushed one went, 0.7 m, into its
+    stretched posture, where it diverged. The hold does not fade: fading it near singular postures lost the
+    claim at 60 N.
 
     Args:
         J_1, J_2: the arms' world-aligned TCP Jacobians (6, n_arm).
         dtau_1, dtau_2: expected minus measured joint torques (n_arm,) [Nm].
         e_abs_rot: the absolute orientation error (eq. abs_error) [rad]; w_abs: the absolute angular
-            velocity [rad/s]; p_reld_world: the desired relative position R_abs p_reld^abs [m].
+            velocity [rad/s]; e_rel_rot, w_rel: the relative orientation error (eq. rel_error) [rad] and
+            angular velocity w_2 - w_1 [rad/s]; p_reld_world: the desired relative position
+            R_abs p_reld^abs [m].
         sigma_min: the damping threshold of the pseudo-inverses (damped_pinv_solve).
         force_state (6,): the low-passed forces of both arms [N], updated in place (low_pass).
         force_alpha: the force filter's step gain [-].
@@ -295,10 +301,11 @@ def aligned_translation(
     low_pass(force_state[3:], f_2, force_alpha)
     f_1, f_2 = force_state[:3], force_state[3:]
     m = swing_component(ALIGNED_HOLD_NM_PER_RAD * e_abs_rot - ALIGNED_HOLD_NMS_PER_RAD * w_abs, p_reld_world)
+    m_rel = 0.5 * (ALIGNED_HOLD_NM_PER_RAD * e_rel_rot - ALIGNED_HOLD_NMS_PER_RAD * w_rel)
     return np.concatenate(
         (
-            reach_fade(J_1) * displacement_translation(J_2, J_1, f_2) + level_torque(J_1, m, sigma_min),
-            reach_fade(J_2) * displacement_translation(J_1, J_2, f_1) + level_torque(J_2, m, sigma_min),
+            reach_fade(J_1) * displacement_translation(J_2, J_1, f_2) + level_torque(J_1, m - m_rel, sigma_min),
+            reach_fade(J_2) * displacement_translation(J_1, J_2, f_1) + level_torque(J_2, m + m_rel, sigma_min),
         )
     )
 
@@ -471,6 +478,8 @@ def control_tick(
             np.ascontiguousarray(dtau[n:]),
             np.ascontiguousarray(e[3:6]),
             matvec(np.ascontiguousarray(J[3:6]), qd),
+            np.ascontiguousarray(e[9:12]),
+            matvec(np.ascontiguousarray(J[9:12]), qd),
             matvec(pose.R_abs, ref.p_reld_abs[k]),
             par.sigma_min,
             ctx.force_state,  # type: ignore[attr-defined]
