@@ -399,10 +399,9 @@ def control_tick(
     ref, par, accel_state, out = ctx.ref, ctx.par, ctx.accel_state, ctx.out  # type: ignore[attr-defined]
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
-    J_1 = np.ascontiguousarray(J_1_full[:, :n])
-    J_2 = np.ascontiguousarray(J_2_full[:, n:])
-    tcp_1 = TcpState(np.ascontiguousarray(T_1[:3, 3]), np.ascontiguousarray(T_1[:3, :3]), J_1)
-    tcp_2 = TcpState(np.ascontiguousarray(T_2[:3, 3]), np.ascontiguousarray(T_2[:3, :3]), J_2)
+    J_1, J_2 = J_1_full[:, :n], J_2_full[:, n:]  # views: every function here reads any layout
+    tcp_1 = TcpState(T_1[:3, 3], T_1[:3, :3], J_1)
+    tcp_2 = TcpState(T_2[:3, 3], T_2[:3, :3], J_2)
     pose = task_pose(tcp_1, tcp_2)
     J = task_jacobian(J_1, J_2)
     q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
@@ -410,7 +409,7 @@ def control_tick(
 
     f_dyn = rigid_body_torque(M, nle, qdd_d) + par.damping * qd
     tau_imp = joint_impedance(par.K_q, par.D_q, q_d, q, qd_d, qd)
-    tau_rec = ref.tau_rec[k].copy() if par.tau_rec_on else np.zeros(2 * n)
+    tau_rec = ref.tau_rec[k] if par.tau_rec_on else np.zeros(2 * n)
 
     zero = np.zeros(3)
     target = TaskTarget(ref.p_absd[k], ref.R_absd[k], ref.p_reld_abs[k], ref.R_reld[k], ref.v_d[k, :6], zero, zero)
