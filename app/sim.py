@@ -111,12 +111,18 @@ class PushProfile:
 MAX_PUSH_START_S = 3600.0
 
 
-def _as_slice(index: np.ndarray) -> slice | np.ndarray:
-    """The same selection as a slice where the indices are evenly spaced (a slice reads faster)."""
+def strided_view(array: np.ndarray, index: np.ndarray | list[int], what: str) -> np.ndarray:
+    """``array[index]`` as a view, for evenly spaced indices (RuntimeError otherwise).
+
+    The plant reads and writes MjData through such views, made once: MjData's arrays live as long as
+    it does, and a view costs no attribute lookup and no indexing per tick.
+    """
+    index = np.asarray(index)
     steps = np.diff(index)
-    if len(index) > 1 and steps[0] > 0 and (steps == steps[0]).all():
-        return slice(int(index[0]), int(index[-1]) + 1, int(steps[0]))
-    return index
+    if len(index) == 0 or (len(index) > 1 and not (steps[0] > 0 and (steps == steps[0]).all())):
+        raise RuntimeError(f"the {what} are not evenly spaced in MjData: {index.tolist()}")
+    step = int(steps[0]) if len(index) > 1 else 1
+    return array[int(index[0]) : int(index[-1]) + 1 : step]
 
 
 class Plant:
@@ -128,13 +134,20 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         self.sensor = sensor or SensorConfig()
         self.dt_s = float(self.model.opt.timestep)
-        m = self.model
-        self._qpos_adr = _as_slice(m.jnt_qposadr[robot.joint_ids])
-        self._dof_adr = _as_slice(robot.dof_ids)
+        m, d = self.model, self.data
+        # views into MjData (see strided_view), in the order of q
+        self._q = strided_view(d.qpos, m.jnt_qposadr[robot.joint_ids], "joint positions")
+        self._qd = strided_view(d.qvel, robot.dof_ids, "joint velocities")
+        self._ctrl = d.ctrl
         # the z component of each joint's torque sensor (its site's z axis is the joint axis)
-        self._sensor_z = _as_slice(np.array([m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]))
-        self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
-        self._warning_counts = self.data.warning.number  # a view: MjData's arrays live as long as it does
+        sensor_z = [m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]
+        self._tau_sensor = strided_view(d.sensordata, sensor_z, "torque sensors")
+        # per arm, the flange body's rows: applied force, position, rotation, centre of mass
+        self._flange_rows = tuple(
+            (d.xfrc_applied[b], d.xpos[b], d.xmat[b].reshape(3, 3), d.xipos[b])
+            for b in (robot.flange_body_id[a] for a in ARMS)
+        )
+        self._warning_counts = d.warning.number
         self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
@@ -153,14 +166,14 @@ class Plant:
         """Put the arms at rest at q (default: home), remove pushes, and return the first measurement."""
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
         if q is not None:
-            self.data.qpos[self._qpos_adr] = self.robot.check_q(q)
+            self._q[:] = self.robot.check_q(q)
         self.clear_pushes()
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         self._warned = self._warning_counts.tobytes()
         # at rest the sensors read the static torques (gravity of links and load)
         self._tau_filtered = None
-        self._tau_last = self._sensed(self.data.qfrc_bias[self._dof_adr].copy())
+        self._tau_last = self._sensed(self.data.qfrc_bias[self.robot.dof_ids])
         return self.measure()
 
     @property
@@ -169,8 +182,7 @@ class Plant:
 
     def measure(self) -> Measurement:
         """The controller's view of the current state."""
-        d = self.data
-        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last.copy())
+        return Measurement(self.data.time, self._q.copy(), self._qd.copy(), self._tau_last.copy())
 
     # -- pushes ------------------------------------------------------------------------------------
     def set_push(self, arm: str, force_world_n: np.ndarray, point_local_m: np.ndarray | None = None) -> None:
@@ -212,16 +224,16 @@ class Plant:
     def _apply_pushes(self) -> None:
         """Write the pushes into ``xfrc_applied`` (force, and its moment about the body's centre of mass),
         at the bodies' current placement: an external force on the link, which the joint sensors feel."""
-        d = self.data
-        for body, push, (force_on, point_on) in zip(self._flange_bodies, self._push, self._push_on, strict=True):
-            row = d.xfrc_applied[body]
+        for (row, xpos, xmat, xipos), push, (force_on, point_on) in zip(
+            self._flange_rows, self._push, self._push_on, strict=True
+        ):
             if not force_on:
                 row[:] = 0.0
                 continue
             f = push[:3]
-            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:] if point_on else d.xpos[body]
+            point = xpos + xmat @ push[3:] if point_on else xpos
             row[:3] = f
-            row[3:] = cross3(point - d.xipos[body], f)
+            row[3:] = cross3(point - xipos, f)
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:
@@ -231,7 +243,7 @@ class Plant:
             DivergenceError: a non-finite command, a non-finite state or an instability MuJoCo reported.
         """
         d = self.data
-        d.ctrl[:] = tau_u  # motors clip to their ctrlrange (the LWR-4 torque limits)
+        self._ctrl[:] = tau_u  # motors clip to their ctrlrange (the LWR-4 torque limits)
         if self._pushing or self._pushed:
             self._apply_pushes()
             self._pushed = self._pushing
@@ -242,9 +254,9 @@ class Plant:
         if warned != self._warned:
             self._warned = warned
             raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")
-        tau = d.sensordata[self._sensor_z].copy()
+        tau = self._tau_sensor.copy()
         self._tau_last = tau if self._ideal else self._sensed(tau)
-        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last)
+        return Measurement(d.time, self._q.copy(), self._qd.copy(), self._tau_last)
 
     def _warning_names(self) -> str:
         return ", ".join(mujoco.mjtWarning(i).name for i, n in enumerate(self._warning_counts) if n > 0)
