@@ -13,12 +13,13 @@ import time
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba import njit
 
 from app.cmp import CMP
 from app.control import Controller, ControllerConfig, Reference, TermsTable, reference_from_cmp, variant_switches
 from app.errors import DivergenceError, InputError
 from app.robot import ARMS, Robot
-from app.sim import Plant, PushProfile, SensorConfig
+from app.sim import Plant, PushProfile, SensorConfig, strided_view
 
 
 class Episode(NamedTuple):
@@ -69,8 +70,7 @@ def run_episode(
     t, q = np.empty(n), np.empty((n, nq))
     tcp = np.zeros((n, 2, 3))
     magnitude = np.zeros(n)
-    sites = [robot.tcp_site_id[a] for a in ARMS]
-    site_xpos = plant.data.site_xpos
+    tcp_now = strided_view(plant.data.site_xpos, [robot.tcp_site_id[a] for a in ARMS], "TCP sites")  # (2, 3)
     arm = push.arm if push is not None else "left"
     unit = push.unit() if push is not None else np.zeros(3)
     qd_limit = 3.0 * robot.qd_max_rad_s.max()
@@ -92,9 +92,9 @@ def run_episode(
                     pushing = m != 0.0
                 magnitude[k] = m
             t[k], q[k] = t_k, meas.q
-            tcp[k] = site_xpos[sites]
+            tcp[k] = tcp_now
             meas = plant.step(terms.tau_u[k])
-            if np.abs(meas.qd).max() > qd_limit:
+            if fastest_joint_speed(meas.qd) > qd_limit:
                 raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
         k = n
     except DivergenceError:
@@ -118,6 +118,12 @@ def run_episode(
         int(terms.saturated[:k].sum()),
         wall,
     )
+
+
+@njit(cache=True)
+def fastest_joint_speed(qd: np.ndarray) -> float:
+    """max |qd| [rad/s] (NaN if any is), compiled: run_episode checks it every tick."""
+    return np.abs(qd).max()
 
 
 def control_decimation(rate_hz: float | None, physics_dt_s: float) -> int:
