@@ -11,7 +11,15 @@ import numpy as np
 import pinocchio as pin
 
 from app.control.config import ACCEL_CUTOFF_HZ, VFT_TRANSLATIONS, ControllerConfig
-from app.control.laws import ControlTerms, LawParams, TermsTable, TickContext, control_tick, saturate
+from app.control.laws import (
+    ControlTerms,
+    LawParams,
+    RigidBodyViews,
+    TermsTable,
+    TickContext,
+    control_tick,
+    saturate,
+)
 from app.control.reference import Reference
 from app.errors import InputError
 from app.kinematics import SIGMA_MIN, ArmKinematics
@@ -23,7 +31,8 @@ class Controller:
 
     Each tick it asks pinocchio for M(q) with the joint placements and Jacobians (crba in the WORLD
     convention computes all three), the nonlinear effects and the TCP frames, and hands them to
-    ``laws.control_tick``.
+    ``laws.control_tick``: the Jacobians as arguments, the rest through views into its pinocchio Data
+    (laws.RigidBodyViews).
     """
 
     def __init__(
@@ -36,6 +45,15 @@ class Controller:
         self.config = config or ControllerConfig()
         self._model, self._data = self.kin.model, self.kin.data
         self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
+        placements = [self._data.oMf[f] for f in self._frames]
+        self._rigid = RigidBodyViews(
+            self._data.M,
+            self._data.nle,
+            placements[0].translation,
+            placements[0].rotation,
+            placements[1].translation,
+            placements[1].rotation,
+        )
         M = pin.crba(robot.pin_model, robot.pin_model.createData(), robot.q_home)
         self._M_home_diag = np.diag(M).copy()
         self.dt_s = reference.dt_s if dt_s is None else float(dt_s)
@@ -46,7 +64,7 @@ class Controller:
         self._own_rows = {s: self._own.row(0)._replace(saturated=s) for s in (False, True)}
         self._table = self._own
         self._params = self._law_params(self.config)
-        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._rigid, self._table)
 
     def _law_params(self, config: ControllerConfig) -> LawParams:
         g, robot, sw = config.gains, self.robot, config.switches
@@ -75,14 +93,14 @@ class Controller:
         """Switch gains, switches or options; takes effect on the next tick."""
         self._params = self._law_params(config)
         self.config = config
-        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._rigid, self._table)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow another reference from the next tick (e.g. one instant held at rest, app.server.hold)."""
         if reference.dt_s != self.dt_s:
             raise InputError(f"the reference's time step {reference.dt_s} s is not the controller's {self.dt_s} s")
         self.reference = reference
-        self._ctx = TickContext(reference, self._params, self._accel_state, self._table)
+        self._ctx = TickContext(reference, self._params, self._accel_state, self._rigid, self._table)
 
     def reset(self) -> None:
         """Forget the acceleration filter's state (call when the plant is reset)."""
@@ -99,7 +117,7 @@ class Controller:
 
     def _use_table(self, table: TermsTable) -> None:
         self._table = table
-        self._ctx = TickContext(self.reference, self._params, self._accel_state, table)
+        self._ctx = TickContext(self.reference, self._params, self._accel_state, self._rigid, table)
 
     def step_into(
         self, table: TermsTable, row: int, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray
@@ -115,14 +133,15 @@ class Controller:
         if table is not self._table:
             self._use_table(table)
         model, data = self._model, self._data
-        M = pin.crba(model, data, q, pin.Convention.WORLD)
-        nle = pin.nonLinearEffects(model, data, q, qd)
+        # into data, which the tick reads through self._rigid: M, nle and the TCPs' placements
+        pin.crba(model, data, q, pin.Convention.WORLD)
+        pin.nonLinearEffects(model, data, q, qd)
         f_1, f_2 = self._frames
-        T_1 = pin.updateFramePlacement(model, data, f_1).homogeneous
-        T_2 = pin.updateFramePlacement(model, data, f_2).homogeneous
+        pin.updateFramePlacement(model, data, f_1)
+        pin.updateFramePlacement(model, data, f_2)
         J_1 = pin.getFrameJacobian(model, data, f_1, pin.LOCAL_WORLD_ALIGNED)
         J_2 = pin.getFrameJacobian(model, data, f_2, pin.LOCAL_WORLD_ALIGNED)
-        return bool(control_tick(self._ctx, row, t_s, q, qd, tau_measured, T_1, T_2, J_1, J_2, M, nle))
+        return bool(control_tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2))
 
 
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:

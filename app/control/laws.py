@@ -113,6 +113,22 @@ class ControlTerms(NamedTuple):
     saturated: bool
 
 
+class RigidBodyViews(NamedTuple):
+    """pinocchio's results that the tick reads, as views into the Controller's pinocchio Data, which
+    Controller.step_into refreshes before each tick (so passing them costs nothing per tick).
+
+    M (n_q, n_q): crba; nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
+    world [m] (3,) and (3, 3), from updateFramePlacement.
+    """
+
+    M: np.ndarray
+    nle: np.ndarray
+    p_1: np.ndarray
+    R_1: np.ndarray
+    p_2: np.ndarray
+    R_2: np.ndarray
+
+
 class TermsTable(NamedTuple):
     """ControlTerms of many ticks: each field with a leading axis of rows (N, ...)."""
 
@@ -358,14 +374,16 @@ class TickContext(structref.StructRefProxy):
     the tick costs one argument, not the dozens of arrays inside it).
 
     Fields: ref (the tabulated Reference), par (LawParams), accel_state (see filtered_acceleration),
-    out (the TermsTable the tick writes into).
+    rigid (RigidBodyViews), out (the TermsTable the tick writes into).
     """
 
-    def __new__(cls, ref: Reference, par: LawParams, accel_state: np.ndarray, out: TermsTable) -> TickContext:
-        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, out)  # type: ignore[no-any-return]
+    def __new__(
+        cls, ref: Reference, par: LawParams, accel_state: np.ndarray, rigid: RigidBodyViews, out: TermsTable
+    ) -> TickContext:
+        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, rigid, out)  # type: ignore[no-any-return]
 
 
-structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "out"])
+structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "rigid", "out"])
 
 
 @njit(cache=True)
@@ -376,32 +394,30 @@ def control_tick(
     q: np.ndarray,
     qd: np.ndarray,
     tau_measured: np.ndarray,
-    T_1: np.ndarray,
-    T_2: np.ndarray,
     J_1_full: np.ndarray,
     J_2_full: np.ndarray,
-    M: np.ndarray,
-    nle: np.ndarray,
 ) -> bool:
     """One control tick: every term of eq. final_ctrl written into row ``row`` of ``ctx.out``.
 
     Args:
-        ctx: the reference, the configuration, the acceleration filter's state and the output table.
+        ctx: the reference, the configuration, the acceleration filter's state, pinocchio's M(q), nonlinear
+            effects and TCP placements (ctx.rigid), and the output table.
         row: the row of ctx.out to write.
         t_s: time along the reference [s] (the reference holds its last row after the end).
         q, qd, tau_measured: the measured state and link-side joint torques (n_q,).
-        T_1, T_2: the TCPs' placements in the world (4, 4); J_1_full, J_2_full: their world-aligned
-            frame Jacobians (6, n_q); M (n_q, n_q), nle (n_q,): pinocchio's crba and nonLinearEffects.
+        J_1_full, J_2_full: the TCPs' world-aligned frame Jacobians (6, n_q).
 
     Returns:
         Whether the torque limits clamped tau_u.
     """
     ref, par, accel_state, out = ctx.ref, ctx.par, ctx.accel_state, ctx.out  # type: ignore[attr-defined]
+    rigid = ctx.rigid  # type: ignore[attr-defined]
+    M, nle = rigid.M, rigid.nle
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
     J_1, J_2 = J_1_full[:, :n], J_2_full[:, n:]  # views: every function here reads any layout
-    tcp_1 = TcpState(T_1[:3, 3], T_1[:3, :3], J_1)
-    tcp_2 = TcpState(T_2[:3, 3], T_2[:3, :3], J_2)
+    tcp_1 = TcpState(rigid.p_1, rigid.R_1, J_1)
+    tcp_2 = TcpState(rigid.p_2, rigid.R_2, J_2)
     pose = task_pose(tcp_1, tcp_2)
     J = task_jacobian(J_1, J_2)
     q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
