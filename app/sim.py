@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import mujoco
 import numpy as np
+from numba import njit
 
 from app.errors import DivergenceError, InputError
 from app.kinematics import cross3
@@ -111,6 +112,15 @@ class PushProfile:
 MAX_PUSH_START_S = 3600.0
 
 
+@njit(cache=True)
+def push_wrench(f: np.ndarray, point: np.ndarray, com: np.ndarray, out: np.ndarray) -> None:
+    """A force f [N] at a point [m] as a row of MuJoCo's xfrc_applied: out = [f; (point - com) x f], the
+    moment taken about the body's centre of mass com [m] (all in the world). Compiled: it runs every
+    tick of a push."""
+    out[:3] = f
+    out[3:] = cross3(point - com, f)
+
+
 def strided_view(array: np.ndarray, index: np.ndarray | list[int], what: str) -> np.ndarray:
     """``array[index]`` as a view, for evenly spaced indices (RuntimeError otherwise).
 
@@ -200,16 +210,17 @@ class Plant:
         norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        p = np.zeros(3)
         if point_local_m is None:
             self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+            point_on = False
         else:
             p = np.asarray(point_local_m, dtype=float)
             if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
                 raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
             self._push[i] = (fx, fy, fz, *p.tolist())
-        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_local_m is not None and bool(p.any()))
-        self._pushing = any(force_on for force_on, _ in self._push_on)
+            point_on = bool(p.any())
+        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_on)
+        self._pushing = any([force_on for force_on, _ in self._push_on])
 
     def clear_pushes(self) -> None:
         self._push[:] = 0.0
@@ -230,10 +241,7 @@ class Plant:
             if not force_on:
                 row[:] = 0.0
                 continue
-            f = push[:3]
-            point = xpos + xmat @ push[3:] if point_on else xpos
-            row[:3] = f
-            row[3:] = cross3(point - xipos, f)
+            push_wrench(push[:3], xpos + xmat @ push[3:] if point_on else xpos, xipos, row)
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:
