@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import mujoco
 import numpy as np
+from numba import njit
 
 from app.errors import DivergenceError, InputError
 from app.kinematics import cross3
@@ -111,12 +112,27 @@ class PushProfile:
 MAX_PUSH_START_S = 3600.0
 
 
-def _as_slice(index: np.ndarray) -> slice | np.ndarray:
-    """The same selection as a slice where the indices are evenly spaced (a slice reads faster)."""
+@njit(cache=True)
+def push_wrench(f: np.ndarray, point: np.ndarray, com: np.ndarray, out: np.ndarray) -> None:
+    """A force f [N] at a point [m] as a row of MuJoCo's xfrc_applied: out = [f; (point - com) x f], the
+    moment taken about the body's centre of mass com [m] (all in the world). Compiled: it runs every
+    tick of a push."""
+    out[:3] = f
+    out[3:] = cross3(point - com, f)
+
+
+def strided_view(array: np.ndarray, index: np.ndarray | list[int], what: str) -> np.ndarray:
+    """``array[index]`` as a view, for evenly spaced indices (RuntimeError otherwise).
+
+    The plant reads and writes MjData through such views, made once: MjData's arrays live as long as
+    it does, and a view costs no attribute lookup and no indexing per tick.
+    """
+    index = np.asarray(index)
     steps = np.diff(index)
-    if len(index) > 1 and steps[0] > 0 and (steps == steps[0]).all():
-        return slice(int(index[0]), int(index[-1]) + 1, int(steps[0]))
-    return index
+    if len(index) == 0 or (len(index) > 1 and not (steps[0] > 0 and (steps == steps[0]).all())):
+        raise RuntimeError(f"the {what} are not evenly spaced in MjData: {index.tolist()}")
+    step = int(steps[0]) if len(index) > 1 else 1
+    return array[int(index[0]) : int(index[-1]) + 1 : step]
 
 
 class Plant:
@@ -128,13 +144,20 @@ class Plant:
         self.data = mujoco.MjData(self.model)
         self.sensor = sensor or SensorConfig()
         self.dt_s = float(self.model.opt.timestep)
-        m = self.model
-        self._qpos_adr = _as_slice(m.jnt_qposadr[robot.joint_ids])
-        self._dof_adr = _as_slice(robot.dof_ids)
+        m, d = self.model, self.data
+        # views into MjData (see strided_view), in the order of q
+        self._q = strided_view(d.qpos, m.jnt_qposadr[robot.joint_ids], "joint positions")
+        self._qd = strided_view(d.qvel, robot.dof_ids, "joint velocities")
+        self._ctrl = d.ctrl
         # the z component of each joint's torque sensor (its site's z axis is the joint axis)
-        self._sensor_z = _as_slice(np.array([m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]))
-        self._flange_bodies = tuple(robot.flange_body_id[a] for a in ARMS)
-        self._warning_counts = self.data.warning.number  # a view: MjData's arrays live as long as it does
+        sensor_z = [m.sensor_adr[m.sensor(name).id] + 2 for name in robot.joint_names]
+        self._tau_sensor = strided_view(d.sensordata, sensor_z, "torque sensors")
+        # per arm, the flange body's rows: applied force, position, rotation, centre of mass
+        self._flange_rows = tuple(
+            (d.xfrc_applied[b], d.xpos[b], d.xmat[b].reshape(3, 3), d.xipos[b])
+            for b in (robot.flange_body_id[a] for a in ARMS)
+        )
+        self._warning_counts = d.warning.number
         self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
         self._push = np.zeros((len(ARMS), 6))
@@ -153,14 +176,14 @@ class Plant:
         """Put the arms at rest at q (default: home), remove pushes, and return the first measurement."""
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
         if q is not None:
-            self.data.qpos[self._qpos_adr] = self.robot.check_q(q)
+            self._q[:] = self.robot.check_q(q)
         self.clear_pushes()
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         self._warned = self._warning_counts.tobytes()
         # at rest the sensors read the static torques (gravity of links and load)
         self._tau_filtered = None
-        self._tau_last = self._sensed(self.data.qfrc_bias[self._dof_adr].copy())
+        self._tau_last = self._sensed(self.data.qfrc_bias[self.robot.dof_ids])
         return self.measure()
 
     @property
@@ -169,8 +192,7 @@ class Plant:
 
     def measure(self) -> Measurement:
         """The controller's view of the current state."""
-        d = self.data
-        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last.copy())
+        return Measurement(self.data.time, self._q.copy(), self._qd.copy(), self._tau_last.copy())
 
     # -- pushes ------------------------------------------------------------------------------------
     def set_push(self, arm: str, force_world_n: np.ndarray, point_local_m: np.ndarray | None = None) -> None:
@@ -188,16 +210,17 @@ class Plant:
         norm = math.sqrt(fx * fx + fy * fy + fz * fz)
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
-        p = np.zeros(3)
         if point_local_m is None:
             self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+            point_on = False
         else:
             p = np.asarray(point_local_m, dtype=float)
             if p.shape != (3,) or not np.isfinite(p).all() or np.linalg.norm(p) > 0.5:
                 raise InputError("push point must be 3 finite numbers within 0.5 m of the flange")
             self._push[i] = (fx, fy, fz, *p.tolist())
-        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_local_m is not None and bool(p.any()))
-        self._pushing = any(force_on for force_on, _ in self._push_on)
+            point_on = bool(p.any())
+        self._push_on[i] = (fx != 0.0 or fy != 0.0 or fz != 0.0, point_on)
+        self._pushing = any([force_on for force_on, _ in self._push_on])
 
     def clear_pushes(self) -> None:
         self._push[:] = 0.0
@@ -212,16 +235,13 @@ class Plant:
     def _apply_pushes(self) -> None:
         """Write the pushes into ``xfrc_applied`` (force, and its moment about the body's centre of mass),
         at the bodies' current placement: an external force on the link, which the joint sensors feel."""
-        d = self.data
-        for body, push, (force_on, point_on) in zip(self._flange_bodies, self._push, self._push_on, strict=True):
-            row = d.xfrc_applied[body]
+        for (row, xpos, xmat, xipos), push, (force_on, point_on) in zip(
+            self._flange_rows, self._push, self._push_on, strict=True
+        ):
             if not force_on:
                 row[:] = 0.0
                 continue
-            f = push[:3]
-            point = d.xpos[body] + d.xmat[body].reshape(3, 3) @ push[3:] if point_on else d.xpos[body]
-            row[:3] = f
-            row[3:] = cross3(point - d.xipos[body], f)
+            push_wrench(push[:3], xpos + xmat @ push[3:] if point_on else xpos, xipos, row)
 
     # -- stepping ----------------------------------------------------------------------------------
     def step(self, tau_u: np.ndarray) -> Measurement:
@@ -231,7 +251,7 @@ class Plant:
             DivergenceError: a non-finite command, a non-finite state or an instability MuJoCo reported.
         """
         d = self.data
-        d.ctrl[:] = tau_u  # motors clip to their ctrlrange (the LWR-4 torque limits)
+        self._ctrl[:] = tau_u  # motors clip to their ctrlrange (the LWR-4 torque limits)
         if self._pushing or self._pushed:
             self._apply_pushes()
             self._pushed = self._pushing
@@ -242,9 +262,9 @@ class Plant:
         if warned != self._warned:
             self._warned = warned
             raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")
-        tau = d.sensordata[self._sensor_z].copy()
+        tau = self._tau_sensor.copy()
         self._tau_last = tau if self._ideal else self._sensed(tau)
-        return Measurement(d.time, d.qpos[self._qpos_adr].copy(), d.qvel[self._dof_adr].copy(), self._tau_last)
+        return Measurement(d.time, self._q.copy(), self._qd.copy(), self._tau_last)
 
     def _warning_names(self) -> str:
         return ", ".join(mujoco.mjtWarning(i).name for i, n in enumerate(self._warning_counts) if n > 0)
