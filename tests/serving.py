@@ -1,11 +1,37 @@
-"""Helpers for the tests that run ``python -m app serve`` in a subprocess."""
+"""Helpers for the tests that run ``python -m app serve`` in a subprocess, and drive it with Chromium."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import httpx
+
+from app.loadtest import free_port
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Browser
+
+REPO = Path(__file__).resolve().parent.parent
+#: Debian's Chromium, driven by Playwright (no browser download), with software WebGL.
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-gl=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
 
 
 def serve_command(port: int, viser_port: int, data: Path) -> list[str]:
@@ -23,3 +49,51 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@contextmanager
+def ready_server(
+    data: Path, log: Path, timeout_s: float, poll_s: float = 0.1
+) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client, dict[str, Any]]]:
+    """A ``serve`` subprocess on free ports, once /api/health says ready: (process, client, health).
+
+    Its output goes to ``log``; the server is stopped (stop_server) when the block ends.
+    """
+    port, viser_port = free_port(), free_port()
+    with log.open("wb") as out:
+        proc = subprocess.Popen(
+            serve_command(port, viser_port, data),
+            cwd=REPO,
+            stdout=out,
+            stderr=out,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10.0)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            assert proc.poll() is None, log.read_text(errors="replace")
+            assert time.monotonic() < deadline, f"the server did not become ready:\n{log.read_text(errors='replace')}"
+            try:
+                health: dict[str, Any] = client.get("/api/health").json()
+            except httpx.TransportError:
+                time.sleep(poll_s)
+                continue
+            if health["ready"]:
+                break
+            time.sleep(poll_s)
+        yield proc, client, health
+    finally:
+        client.close()
+        stop_server(proc)
+
+
+@contextmanager
+def chromium() -> Iterator[Browser]:
+    """A headless Chromium for Playwright (the tests that use it skip when it is missing)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield browser
+        browser.close()

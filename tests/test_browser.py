@@ -8,7 +8,6 @@ WebGL would otherwise keep both CPUs busy; the embedding and the scene get their
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
 import time
@@ -19,25 +18,11 @@ from typing import TYPE_CHECKING
 
 import httpx
 import pytest
-from serving import serve_command, stop_server
-
-from app.loadtest import free_port
+from serving import CHROMIUM, REPO, chromium, ready_server
 
 if TYPE_CHECKING:
     from playwright.sync_api import Browser, Page
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-gl=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-REPO = Path(__file__).resolve().parent.parent
 STORED_CMP = REPO / "data" / "cmp_6dof_2.50kg.npz"
 START_TIMEOUT_S = 90.0
 UI_TIMEOUT_MS = 15_000
@@ -68,42 +53,14 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     data.mkdir()
     if STORED_CMP.is_file():
         shutil.copy(STORED_CMP, data / STORED_CMP.name)
-    port, viser_port = free_port(), free_port()
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            serve_command(port, viser_port, data),
-            cwd=REPO,
-            stdout=out,
-            stderr=out,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-    base = f"http://127.0.0.1:{port}"
-    client = httpx.Client(base_url=base, timeout=10.0)
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            assert proc.poll() is None, log.read_text(errors="replace")
-            assert time.monotonic() < deadline, f"the server did not become ready:\n{log.read_text(errors='replace')}"
-            try:
-                health = client.get("/api/health").json()
-            except httpx.TransportError:
-                time.sleep(0.1)
-                continue
-            if health["ready"]:
-                break
-            time.sleep(0.1)
-        yield Server(proc, client, base, health["scene_url"], log)
-    finally:
-        client.close()
-        stop_server(proc)
+    with ready_server(data, log, START_TIMEOUT_S) as (proc, client, health):
+        yield Server(proc, client, str(client.base_url).rstrip("/"), health["scene_url"], log)
 
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture()

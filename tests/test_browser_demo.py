@@ -23,27 +23,14 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
-from serving import serve_command, stop_server
+from serving import CHROMIUM, REPO, chromium, ready_server
 
-from app.loadtest import free_port
 from app.robot import ARMS
 from app.server.scene.server import CAMERA_FOV_RAD, framing_camera, home_points
 
 if TYPE_CHECKING:
     from playwright.sync_api import Browser, Page
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-gl=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-REPO = Path(__file__).resolve().parent.parent
 START_TIMEOUT_S = 150.0
 UI_TIMEOUT_MS = 20_000
 SCENE_SETTLE_MS = 8_000  # software WebGL: the first frames take seconds
@@ -92,45 +79,17 @@ class Server:
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     tmp = tmp_path_factory.mktemp("demo")
     data, log = tmp / "data", tmp / "server.log"
-    port, viser_port = free_port(), free_port()
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            serve_command(port, viser_port, data),
-            cwd=REPO,
-            stdout=out,
-            stderr=out,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-    base = f"http://127.0.0.1:{port}"
-    client = httpx.Client(base_url=base, timeout=10.0)
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            assert proc.poll() is None, log.read_text(errors="replace")
-            assert time.monotonic() < deadline, f"the server did not become ready:\n{log.read_text(errors='replace')}"
-            try:
-                health = client.get("/api/health").json()
-            except httpx.TransportError:
-                time.sleep(0.2)
-                continue
-            if health["ready"]:
-                break
-            time.sleep(0.2)
+    with ready_server(data, log, START_TIMEOUT_S, poll_s=0.2) as (proc, client, health):
         scene = health.get("scene_url") or f"http://127.0.0.1:{health['viser_port']}/"
-        srv = Server(proc, client, base, scene, log)
+        srv = Server(proc, client, str(client.base_url).rstrip("/"), scene, log)
         assert client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
         yield srv
-    finally:
-        client.close()
-        stop_server(proc)
 
 
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Browser]:
-    with sync_api.sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 def open_scene(browser: Browser, server: Server, width: int, height: int) -> Page:
