@@ -258,8 +258,7 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     Returns:
         x (n,).
     """
-    J = np.ascontiguousarray(J)
-    b = np.ascontiguousarray(b)
+    b = np.ascontiguousarray(b)  # for U.T @ b; np.linalg reads J in any layout (it copies it for LAPACK)
     if J.shape[0] == J.shape[1]:
         try:
             x = np.linalg.solve(J, b)
