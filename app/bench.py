@@ -22,8 +22,9 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
     """Time ``ticks`` bare mj_step calls and ``ticks`` full ticks (controller + sensing + step), RUNS times.
 
     Returns:
-        mj_step_us, tick_us (medians), their ratio, realtime_factor (of a pushed offline episode of the
-        entire controller, with its per-tick recording), warmup_s (building the controller and its
+        mj_step_us, tick_us (medians), their ratio, realtime_factor (the median over RUNS pushed offline
+        episodes of the entire controller, with their per-tick recording, after a first one, whose figure
+        is realtime_factor_first), warmup_s (building the controller and its
         first ticks, where the compiled law loads from its cache or compiles), and the sizes timed.
     """
     robot, cmp, _ = load_or_learn(folder=folder)
@@ -57,16 +58,21 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
         tick_us.append((time.perf_counter() - t0) / ticks * 1e6)
     mj_step_us, tick = statistics.median(bare_us), statistics.median(tick_us)
 
+    # the offline real-time factor in steady state, as a sweep's worker runs episode after episode: the
+    # first pushed episode of a process also loads (or compiles) the push's compiled helpers, so it is
+    # run first, untimed, and the figure is the median of RUNS episodes after it
     duration = min(reference.duration_s, max(2.0, ticks * plant.dt_s))
-    episode = run_episode(
-        robot, reference, ControllerConfig(), "entire", PushProfile(start_s=0.5, duration_s=1.0), duration_s=duration
-    )
-    sim_s = float(len(episode.t_s)) * plant.dt_s
+    push = PushProfile(start_s=0.5, duration_s=1.0)
+    factors = []
+    for _ in range(RUNS + 1):
+        episode = run_episode(robot, reference, ControllerConfig(), "entire", push, duration_s=duration)
+        factors.append(float(len(episode.t_s)) * plant.dt_s / episode.wall_s)
     return {
         "mj_step_us": mj_step_us,
         "tick_us": tick,
         "ratio": tick / mj_step_us,
-        "realtime_factor": sim_s / episode.wall_s,
+        "realtime_factor": statistics.median(factors[1:]),
+        "realtime_factor_first": factors[0],
         "warmup_s": warmup_s,
         "runs": RUNS,
         "ticks": ticks,
