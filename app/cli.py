@@ -131,7 +131,7 @@ def add_push_arguments(p: argparse.ArgumentParser) -> None:
         choices=VFT_TRANSLATIONS,
         default=None,
         help="what tau_vft copies onto the other arm: the estimated force (the paper), the TCP displacement, "
-        "or the displacement of a pure TCP force with the absolute orientation held (aligned)",
+        "or the displacement of a pure TCP force with the hands' orientations held (aligned)",
     )
     p.add_argument("--k-rel-rot", type=nonnegative_float, default=None, help="relative orientation gain [Nm/rad]")
     p.add_argument(

@@ -142,9 +142,9 @@ class ControllerConfig:
             re-expresses the learned load torque at the actual posture (see laws.expected_load_torque).
         vft_translation: "force" copies the estimated wrench (the paper, eq. vft_final);
             "displacement" copies the quasi-static TCP displacement instead (laws.displacement_translation);
-            "aligned" copies the displacement of the push taken as a pure TCP force and holds the
-            absolute orientation about the axes that swing the relative target, with torques that do not
-            move the TCPs (laws.aligned_translation).
+            "aligned" copies the displacement of the push taken as a pure TCP force (low-passed) and
+            holds the absolute orientation about the axes that swing the relative target, and the hands'
+            relative orientation, with torques that do not move the TCPs (laws.aligned_translation).
         K_s1: gain of the null-space posture torque of the redundant (7-joint) controller
             (eq. torque_ctrler2) [-]; unused for 6-joint arms.
     """
