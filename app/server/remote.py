@@ -30,6 +30,7 @@ import queue
 import signal
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -85,42 +86,41 @@ def die_with_parent(parent_pid: int) -> bool:
     return os.getppid() == parent_pid  # it may have died before prctl took effect
 
 
-def _child(
-    cmp_path: str,
-    runs_folder: str,
-    load_kg: float,
-    redundant: bool,
-    limits: RunLimits,
-    parent_pid: int,
-    commands: Any,
-    out: Any,
-) -> None:
+@dataclass(frozen=True)
+class LoopSpec:
+    """What the loop process needs to start (picklable: it crosses into the child).
+
+    cmp_path: the CMP file; runs_folder: where recordings go; load_kg, redundant: the plant's
+    RobotConfig; limits: the recording limits; parent_pid: the server process, whose death ends the loop.
+    """
+
+    cmp_path: str
+    runs_folder: str
+    load_kg: float
+    redundant: bool
+    limits: RunLimits
+    parent_pid: int
+
+
+def _child(spec: LoopSpec, commands: Any, out: Any) -> None:
     """The child process: load the CMP, run a LiveSession, publish its state, obey commands."""
     signal.signal(signal.SIGTERM, _on_sigterm)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the server stops us
     out.cancel_join_thread()  # exiting never waits for the pipe to drain
-    if die_with_parent(parent_pid):
-        _serve_loop(cmp_path, runs_folder, load_kg, redundant, limits, parent_pid, commands, out)
+    if die_with_parent(spec.parent_pid):
+        _serve_loop(spec, commands, out)
     os._exit(0)  # skip multiprocessing's exit handlers: nothing may block the exit
 
 
-def _serve_loop(
-    cmp_path: str,
-    runs_folder: str,
-    load_kg: float,
-    redundant: bool,
-    limits: RunLimits,
-    parent_pid: int,
-    commands: Any,
-    out: Any,
-) -> None:
+def _serve_loop(spec: LoopSpec, commands: Any, out: Any) -> None:
     from app.cmp import CMP
     from app.server.session import LiveSession
 
     raise_priority()
-    robot = Robot(RobotConfig(redundant=redundant, load_kg=load_kg))
-    cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
-    session = LiveSession(robot, cmp, RunStore(Path(runs_folder), limits), limits=limits)
+    parent_pid, limits = spec.parent_pid, spec.limits
+    robot = Robot(RobotConfig(redundant=spec.redundant, load_kg=spec.load_kg))
+    cmp = CMP.load(spec.cmp_path, expected_model_hash=robot.model_hash)
+    session = LiveSession(robot, cmp, RunStore(Path(spec.runs_folder), limits), limits=limits)
     session.start()
     sent_event = sent_result = 0
     n = 0
@@ -249,12 +249,14 @@ class SessionProcess:
         proc = self._ctx.Process(
             target=_child,
             args=(
-                str(self._cmp_path),
-                str(self.runs.folder),
-                self.robot.config.load_kg,
-                self.robot.config.redundant,
-                self.limits,
-                os.getpid(),
+                LoopSpec(
+                    str(self._cmp_path),
+                    str(self.runs.folder),
+                    self.robot.config.load_kg,
+                    self.robot.config.redundant,
+                    self.limits,
+                    os.getpid(),
+                ),
                 commands,
                 out,
             ),
