@@ -636,6 +636,9 @@ def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
     """The finding: a NaN from the Handle k slider was shared by all clients; then every other drag gave 0 N,
     a drag in progress kept its last force, and pose updates dropped to 6/s."""
     wait_until_quiet(server)
+    # the arms hold still, so the handle's offset from the TCP (and the force it pulls with) is known
+    assert server.client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
+    time.sleep(0.5)
     tcp = server.client.get("/api/state").json()["tcp_m"]["left"]
     gains = server.client.get("/api/gains").json()["gains"]
 
@@ -663,9 +666,12 @@ def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
             await c.close()
         return {"during": during, "after": after, "windows_per_s": windows / 1.0}
 
-    out = asyncio.run(scenario())
+    try:
+        out = asyncio.run(scenario())
+    finally:
+        assert server.client.post("/api/control", json={"action": "play"}).json()["playing"] is True
     applied = out["during"]["applied_n"][0]
-    assert 1.0 < applied < 15.0, out["during"]  # B's drag pulls (at most 10 N at 200 N/m; the arm yields)
+    assert 1.0 < applied < 11.0, out["during"]  # B's drag pulls (at most 10 N at 200 N/m; the arm yields)
     assert out["after"]["applied_n"][0] == 0.0  # and the release removes it
     assert out["windows_per_s"] > 10.0  # pose updates kept flowing
     assert server.client.get("/api/gains").json()["gains"] == gains  # the gain slider refused every value
