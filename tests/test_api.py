@@ -172,13 +172,18 @@ def test_switches_change_the_terms_on_the_next_tick(server: Server) -> None:
         "vft_translation": "force",
         "applied": True,
     }
-    push(server, arm="left", direction=[0, 1, 0], peak_n=PEAK_N, duration_s=1.5)
-    time.sleep(0.6)
-    state = c.get("/api/state").json()
-    assert state["switches"]["tau_vft"] is False and state["variant"] == "biman"
-    assert np.linalg.norm(state["applied_n"]["left"]) > 5.0
-    assert np.abs(state["terms"]["tau_vft"]).max() == 0.0
-    assert np.abs(state["terms"]["tau_biman"]).max() > 0.0
+    try:
+        push(server, arm="left", direction=[0, 1, 0], peak_n=PEAK_N, duration_s=1.5)
+        # near the bump's middle, in the loop's time (on a loaded machine it may lag the wall clock)
+        deadline = time.monotonic() + 5.0
+        while np.linalg.norm((state := c.get("/api/state").json())["applied_n"]["left"]) <= 5.0:
+            assert time.monotonic() < deadline, state["applied_n"]
+            time.sleep(0.05)
+        assert state["switches"]["tau_vft"] is False and state["variant"] == "biman"
+        assert np.abs(state["terms"]["tau_vft"]).max() == 0.0
+        assert np.abs(state["terms"]["tau_biman"]).max() > 0.0
+    finally:  # the later tests expect the entire controller
+        c.post("/api/switches", json={"variant": "entire"})
 
     r = c.post("/api/switches", json={"variant": "entire"})
     assert r.status_code == 200 and r.json()["switches"]["tau_vft"] is True
