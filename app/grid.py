@@ -184,6 +184,24 @@ def _estimate_line(label: str, cell: dict[Push, dict[str, Any]]) -> str:
     )
 
 
+def _ratio_lines(entire: dict[Push, dict[str, Any]], biman: dict[Push, dict[str, Any]]) -> list[str]:
+    """How far the claims hold, push by push: the error ratios against biman and the hands' relative turn."""
+    pushes = [p for p in entire if p in biman and not entire[p]["diverged"] and not biman[p]["diverged"]]
+    if not pushes:
+        return []
+    rel = np.array([entire[p]["rel_error_m"] / biman[p]["rel_error_m"] for p in pushes])
+    soft = np.array([entire[p]["abs_error_m"] / biman[p]["abs_error_m"] for p in pushes])
+    turn_e = np.array([entire[p]["rel_rot_error_rad"] for p in pushes])
+    turn_b = np.array([biman[p]["rel_rot_error_rad"] for p in pushes])
+    arm, d, peak = pushes[int(np.argmin(soft))]
+    return [
+        f"- rel(entire) / rel(biman): median {np.median(rel):.2f}, largest {rel.max():.2f}",
+        f"- abs(entire) / abs(biman): median {np.median(soft):.2f}, smallest {soft.min():.3f} ({arm} ({d}) {peak:g} N)",
+        f"- relative orientation error(entire) < that of biman in {int((turn_e < turn_b).sum())} of {len(pushes)} "
+        f"pushes; medians {np.median(turn_e):.3f} and {np.median(turn_b):.3f} rad",
+    ]
+
+
 def tallies(rows: list[dict[str, Any]]) -> list[str]:
     """The grid's claims push by push, as Markdown lines ("rel(entire) < rel(biman) in N of M pushes")."""
     rec = _by_push(rows, NO_TRANSLATION, "rec")
@@ -219,6 +237,7 @@ def tallies(rows: list[dict[str, Any]]) -> list[str]:
             at = {p: r for p, r in entire.items() if p[0] == arm}
             n, m, _ = _count(at, biman, _rel_lower)
             lines.append(f"  - pushing the {arm} arm: rel(entire) < rel(biman) in {n} of {m}")
+        lines += _ratio_lines(entire, biman)
         lines.append(_estimate_line(f"entire with `{t}`", entire))
         if t != VFT_TRANSLATIONS[0]:
             paper = _by_push(rows, VFT_TRANSLATIONS[0], "entire")

@@ -215,6 +215,7 @@ def _row(translation: str, variant: str, arm: str, rel: float, abs_: float, dive
         "abs_error_m": abs_,
         "rel_error_m": rel,
         "hand_distance_error_m": rel / 2,
+        "rel_rot_error_rad": 10.0 * rel,
         "estimate_error_n": 0.2,
         "applied_n": 20.0,
         "diverged": diverged,
@@ -234,6 +235,10 @@ def test_grid_tallies_count_push_by_push_and_leave_diverged_runs_out() -> None:
     assert "rel(entire) < rel(biman) in 1 of 1 pushes" in text
     assert "abs(entire) >= 1.5 abs(biman) in 1 of 1 pushes" in text
     assert "diverged, entire: 1 of 2" in text
+    # the ratios against biman, over the one push where neither diverged: 0.001 / 0.005 and 0.1 / 0.05
+    assert "rel(entire) / rel(biman): median 0.20, largest 0.20" in text
+    assert "abs(entire) / abs(biman): median 2.00, smallest 2.000 (left (0,1,0) 20 N)" in text
+    assert "relative orientation error(entire) < that of biman in 1 of 1 pushes; medians 0.010 and 0.050 rad" in text
 
 
 # -- realism: sensor noise and bias, the control rate ---------------------------------------------
