@@ -253,8 +253,11 @@ def test_downloads_from_the_landing_page(browser: Browser, server: Server, tmp_p
     expect(page.locator("#status")).to_have_attribute("data-status", "running", timeout=UI_TIMEOUT_MS)
     record = page.locator("#btn-record")
     expect(record).to_be_enabled(timeout=UI_TIMEOUT_MS)
+    # the button starts or stops by what the page last heard from /api/metrics: wait until it offers a start
+    expect(record).to_have_text("start recording", timeout=UI_TIMEOUT_MS)
     with page.expect_response("**/api/runs/start"):
         record.click()
+    expect(record).to_have_text("stop recording", timeout=UI_TIMEOUT_MS)
     page.wait_for_timeout(1200)
     with page.expect_response("**/api/runs/stop"):
         record.click()
