@@ -20,7 +20,7 @@ from app.control.laws import displacement_translation, expected_load_torque
 from app.errors import InputError, UnknownNameError
 from app.kinematics import ArmKinematics, task_jacobian
 from app.robot import ARMS, Robot
-from app.sim import Plant
+from app.sim import Measurement, Plant
 
 
 def _off_reference_state(robot: Robot, ref: Reference) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -82,22 +82,44 @@ def test_tau_biman_is_the_task_jacobian_transpose_of_the_task_force(robot: Robot
     np.testing.assert_allclose(c.tau_biman, J.T @ force, atol=1e-9)
 
 
+def _settled_under_push(robot: Robot, ref: Reference, force: np.ndarray) -> Measurement:
+    """The plant at rest at the reference's start under a known push on the left TCP (a stiff PD with the
+    plant's own gravity holds it), measured."""
+    plant = Plant(robot)
+    q = ref.q_d[0].copy()
+    plant.reset(q)
+    plant.set_push("left", force)
+    data = plant.data
+    meas = plant.measure()
+    for _ in range(4000):
+        meas = plant.step(600.0 * (q - meas.q) - 60.0 * meas.qd + data.qfrc_bias[robot.dof_ids])
+    assert np.abs(meas.qd).max() < 1e-6
+    return meas
+
+
+def test_the_aligned_copy_is_filtered_and_restarts_when_switched_on(robot: Robot, short_reference: Reference) -> None:
+    meas = _settled_under_push(robot, short_reference, np.array([0.0, 15.0, 0.0]))
+    aligned = ControllerConfig(switches=VARIANTS["entire"], vft_translation="aligned")
+    c = Controller(robot, short_reference, aligned)
+    first = c.step(0.0, meas.q, meas.qd, meas.tau_measured).tau_vft.copy()
+    for _ in range(300):  # the same measurement: only the force filter changes, towards the estimate
+        steady = c.step(0.0, meas.q, meas.qd, meas.tau_measured).tau_vft.copy()
+    assert np.linalg.norm(steady - first) > 1.0
+    c.set_config(aligned.with_variant("biman"))  # tau_vft off for a tick, then on again
+    c.step(0.0, meas.q, meas.qd, meas.tau_measured)
+    c.set_config(aligned)
+    again = c.step(0.0, meas.q, meas.qd, meas.tau_measured).tau_vft
+    np.testing.assert_allclose(again, first, atol=1e-9)  # the filter starts again from zero, not from stale
+
+
 def test_the_estimate_recovers_a_known_static_push_and_tau_vft_copies_it(
     robot: Robot, short_reference: Reference
 ) -> None:
     # Independent: a known force on the plant at rest; the controller's estimate from the sensors must
     # return it, and tau_vft must be the other arm's J^T of it.
     ref = short_reference
-    plant = Plant(robot)
-    q = ref.q_d[0].copy()
-    plant.reset(q)
     force = np.array([4.0, 12.0, -3.0])
-    plant.set_push("left", force)
-    data = plant.data
-    meas = plant.measure()
-    for _ in range(4000):  # stiff PD with the plant's own gravity: settles under the push
-        meas = plant.step(600.0 * (q - meas.q) - 60.0 * meas.qd + data.qfrc_bias[robot.dof_ids])
-    assert np.abs(meas.qd).max() < 1e-6
+    meas = _settled_under_push(robot, ref, force)
     c = Controller(robot, ref, ControllerConfig(switches=VARIANTS["vft"])).step(0.0, meas.q, meas.qd, meas.tau_measured)
     # at rest the posture-mode expected torque is the loaded plant's gravity up to the load's lever
     np.testing.assert_allclose(c.wrench_est[0, :3], force, atol=0.05)

@@ -100,6 +100,9 @@ class Controller:
 
     def set_config(self, config: ControllerConfig) -> None:
         """Switch gains, switches or options; takes effect on the next tick."""
+        old = self.config
+        if (old.vft_translation, old.switches.tau_vft) != (config.vft_translation, config.switches.tau_vft):
+            self._force_state[:] = 0.0  # the filter updates only while it is in use: no stale force
         self._params = self._law_params(config)
         self.config = config
         self._ctx = self._context()
