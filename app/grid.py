@@ -135,13 +135,18 @@ def _by_push(rows: list[dict[str, Any]], translation: str, variant: str) -> dict
     }
 
 
+def _both_ran(a: dict[Push, dict[str, Any]], b: dict[Push, dict[str, Any]]) -> list[Push]:
+    """The pushes of a that b has too, where neither run diverged."""
+    return [p for p in a if p in b and not a[p]["diverged"] and not b[p]["diverged"]]
+
+
 def _count(
     a: dict[Push, dict[str, Any]],
     b: dict[Push, dict[str, Any]],
     holds: Callable[[dict[str, Any], dict[str, Any]], bool],
 ) -> tuple[int, int, list[Push]]:
     """On the pushes where neither run diverged: how many satisfy holds(a, b), of how many, and where not."""
-    pushes = [p for p in a if p in b and not a[p]["diverged"] and not b[p]["diverged"]]
+    pushes = _both_ran(a, b)
     failed = [p for p in pushes if not holds(a[p], b[p])]
     return len(pushes) - len(failed), len(pushes), failed
 
@@ -186,7 +191,7 @@ def _estimate_line(label: str, cell: dict[Push, dict[str, Any]]) -> str:
 
 def _ratio_lines(entire: dict[Push, dict[str, Any]], biman: dict[Push, dict[str, Any]]) -> list[str]:
     """How far the claims hold, push by push: the error ratios against biman and the hands' relative turn."""
-    pushes = [p for p in entire if p in biman and not entire[p]["diverged"] and not biman[p]["diverged"]]
+    pushes = _both_ran(entire, biman)
     if not pushes:
         return []
     rel = np.array([entire[p]["rel_error_m"] / biman[p]["rel_error_m"] for p in pushes])

@@ -35,6 +35,11 @@ from app.server.state import ServerState
 
 RunId = Annotated[str, PathParam(max_length=64, description=f"a run id ({RUN_ID_PATTERN.pattern})")]
 RUN_RESPONSES: dict[int | str, dict[str, Any]] = {**ERROR_RESPONSES, 404: {"model": ErrorResponse}}
+#: The exports (MCAP, figure) also refuse a run with no rows or broken files.
+EXPORT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **RUN_RESPONSES,
+    409: {"model": ErrorResponse, "description": "the run has no rows yet, or its files are broken"},
+}
 RECORDING_RESPONSES: dict[int | str, dict[str, Any]] = {
     **SESSION_RESPONSES,
     404: {"model": ErrorResponse, "description": "no such run"},
@@ -163,8 +168,7 @@ def download(data: bytes, media_type: str, filename: str) -> Response:
     response_class=Response,
     responses={
         200: {"content": {"application/octet-stream": {}}, "description": "the run as MCAP (JSON messages)"},
-        **RUN_RESPONSES,
-        409: {"model": ErrorResponse, "description": "the run has no rows yet, or its files are broken"},
+        **EXPORT_RESPONSES,
     },
 )
 def get_run_mcap(state: State, run_id: RunId) -> Response:
@@ -178,8 +182,7 @@ def get_run_mcap(state: State, run_id: RunId) -> Response:
     response_class=Response,
     responses={
         200: {"content": {"image/png": {}}, "description": "errors, forces and torque terms over time"},
-        **RUN_RESPONSES,
-        409: {"model": ErrorResponse, "description": "the run has no rows yet, or its files are broken"},
+        **EXPORT_RESPONSES,
     },
 )
 def get_run_figure(state: State, run_id: RunId) -> Response:
