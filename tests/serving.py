@@ -106,6 +106,21 @@ def ready_request(client: httpx.Client, method: str, path: str, **kwargs: Any) -
     return responses[0]
 
 
+def set_playing(client: httpx.Client, playing: bool) -> None:
+    """Play or stop the trajectory and wait until the loop has done it: a loop that is behind answers 202
+    (queued, applied when it catches up), whose ``playing`` is still the old one."""
+    action = "play" if playing else "stop"
+    r = client.post("/api/control", json={"action": action})
+    assert r.status_code in (200, 202), r.text
+    if r.status_code == 200:
+        assert r.json()["playing"] is playing, r.text
+    wait_until(
+        lambda: ready_request(client, "GET", "/api/state").json()["playing"] is playing,
+        f"the loop did not apply {action!r}",
+        poll_s=0.05,
+    )
+
+
 #: Debian's Chromium, driven by Playwright (no browser download), with software WebGL.
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [

@@ -40,6 +40,7 @@ from serving import (
     ready_request,
     ready_server,
     serve_command,
+    set_playing,
     stop_server,
     wait_ticks,
     wait_until,
@@ -682,7 +683,7 @@ def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
     a drag in progress kept its last force, and pose updates dropped to 6/s."""
     wait_until_quiet(server)
     # the arms hold still, so the handle's offset from the TCP (and the force it pulls with) is known
-    assert server.client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
+    set_playing(server.client, False)
     wait_ticks(server.tick, 500)
     tcp = server.client.get("/api/state").json()["tcp_m"]["left"]
     gains = server.client.get("/api/gains").json()["gains"]

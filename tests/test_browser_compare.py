@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, chromium, ready_server, wait_ticks
+from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, chromium, ready_server, set_playing, wait_ticks
 from test_browser_demo import Server, drag_handle
 
 from app.server.scene.rigs import framing_points
@@ -42,7 +42,7 @@ def server(learned_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
     with ready_server(data, tmp / "server.log", poll_s=0.2, extra=("--compare", ",".join(VARIANTS))) as served:
         scene = served.health.get("scene_url") or f"http://127.0.0.1:{served.health['viser_port']}/"
         srv = Server(served.proc, served.client, served.base, scene, served.log)
-        assert served.client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
+        set_playing(served.client, False)
         yield srv
 
 

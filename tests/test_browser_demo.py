@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, Served, chromium, wait_until
+from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, Served, chromium, set_playing, wait_until
 
 from app.robot import ARMS
 from app.server.scene.meshes import HANDLE_SCALE as HANDLE_SCALE_M  # the drag handles' size [m]
@@ -81,9 +81,9 @@ def server(shared_server: Served) -> Iterator[Server]:
     health, client = shared_server.health, shared_server.client
     scene = health.get("scene_url") or f"http://127.0.0.1:{health['viser_port']}/"
     srv = Server(shared_server.proc, client, shared_server.base, scene, shared_server.log)
-    assert client.post("/api/control", json={"action": "stop"}).json()["playing"] is False
+    set_playing(client, False)
     yield srv
-    assert client.post("/api/control", json={"action": "play"}).json()["playing"] is True
+    set_playing(client, True)
 
 
 @pytest.fixture(scope="module")

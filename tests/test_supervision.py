@@ -20,7 +20,7 @@ from app.cmp.store import cmp_filename
 from app.robot import Robot
 from app.server import STATIC_DIR
 from app.server.api import create_app
-from app.server.protocol import START_DEADLINE_S, CancelStart, StartRecording
+from app.server.protocol import START_DEADLINE_S, CancelStart, PlayTrajectory, StartRecording
 from app.server.remote import SessionProcess
 from app.server.runlog import RunRecorder, RunStore
 from app.server.session import LiveSession
@@ -62,10 +62,20 @@ def test_a_loop_thread_that_stops_ticking_in_a_live_process_is_restarted(  # typ
     proc.start()
     try:
         first = proc.pid
+        # once the first child's loop thread has stopped (health: not ticking; the supervisor kills the
+        # child only later, at TICK_HUNG_S) it applies nothing more: a command sent now is queued in a
+        # child that dies with it, and must reach the next child
+        assert came_true(lambda: proc.snapshot().tick > 0 and not proc.health().ready, 60.0), proc.health()
+        assert proc.restart_count == 0
+        assert proc.snapshot().playing
+        seq = proc.submit(PlayTrajectory(False))
         assert came_true(lambda: proc.restart_count == 1, 60.0), proc.health()
         restart = [e for e in proc.events_after(0) if e.kind == "loop_restart"]
         assert restart and "stopped ticking" in restart[0].message
         assert came_true(lambda: proc.health().ready, 60.0) and proc.pid != first
+        assert came_true(lambda: proc.snapshot().commands_applied >= seq, 60.0), proc.snapshot().commands_applied
+        assert proc.snapshot().playing is False  # the queued stop, applied by the restarted loop
+        assert not [e for e in proc.events_after(0) if e.kind == "command_dropped"]
     finally:
         proc.stop()
 

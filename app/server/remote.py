@@ -16,6 +16,10 @@ ticks for :data:`HUNG_S`; an event says so and a recording it had open is marked
 says so in words, and :meth:`SessionProcess.restart` (``POST /api/control {"action": "restart"}``)
 starts it again.
 
+Commands survive a restart: a command the API answered as queued (202) but the dead child had not
+applied yet is sent to the next child, in order, before anything new. Once only: a command still not
+applied when that child dies too (it may be what kills it) is dropped, with a ``command_dropped`` event.
+
 The child never outlives the server: the kernel sends it SIGTERM when the supervising thread dies
 (``PR_SET_PDEATHSIG``; SIGKILL of the server included), it also checks its parent pid at every
 publication, and it never waits on its output pipe (``cancel_join_thread``, ``put_nowait``), so a full
@@ -63,10 +67,12 @@ HISTORY_EVERY = 6  # publications (10 Hz)
 #: whatever else it does: the whole process is stuck.
 HUNG_S = 5.0
 #: A loop thread that has not ticked for this long while its process keeps publishing (so the process
-#: gets the CPU: the machine is not starving it) is dead or hung: the child is restarted [s].
-TICK_HUNG_S = 0.5
-#: Publications seen without a new tick before TICK_HUNG_S counts (0.25 s of publishing at 60 Hz).
-PUBLISHED_WITHOUT_TICK = 15
+#: gets the CPU: the machine is not starving it) is dead or hung: the child is restarted [s]. Not less:
+#: on a loaded 2-core machine (a browser rendering in software beside two test workers) the loop thread
+#: of a healthy child was seen to miss the CPU for 0.5 s while its publishing thread ran.
+TICK_HUNG_S = 2.0
+#: Publications seen without a new tick before TICK_HUNG_S counts (1 s of publishing at 60 Hz).
+PUBLISHED_WITHOUT_TICK = 60
 MAX_RESTARTS = 3
 RESTART_WINDOW_S = 60.0
 #: The loop process asks for this niceness (a higher priority than normal processes, and than the -8
@@ -244,6 +250,10 @@ class SessionProcess:
         self.results = ResultLog()
         self.stats = _Stats()
         self._sender = SequencedSender(None)
+        # commands sent but not yet applied by the child (seq -> command), resent to the next child once
+        self._unapplied: dict[int, Command] = {}
+        self._resent: set[int] = set()
+        self._send_lock = threading.Lock()  # a submit and a restart's resending never interleave
         self._proc: Any = None
         self._last_publish = 0.0
         self._supervisor: threading.Thread | None = None
@@ -342,8 +352,34 @@ class SessionProcess:
         proc.start()
         self._beat = TickBeat(beat)
         self._published_without_tick = self._last_seen_ticks = 0
-        self._sender.target = commands
+        with self._send_lock:
+            self._resend_unapplied(commands)
+            self._sender.target = commands
         return proc, commands, out
+
+    def _resend_unapplied(self, commands: Any) -> None:
+        """Queue for a new child the commands its predecessor took but never applied (see the module);
+        a command resent once already is dropped with an event instead."""
+        sim_t = self._snapshot.run_t_s if self._snapshot is not None else 0.0
+        for seq in sorted(self._unapplied):
+            command = self._unapplied[seq]
+            if seq in self._resent:
+                del self._unapplied[seq]
+                self.events.add(
+                    sim_t,
+                    "command_dropped",
+                    f"{type(command).__name__} (command {seq}) was not applied by two loops in a row: dropped; "
+                    "send it again",
+                )
+                continue
+            try:
+                commands.put_nowait((seq, command))
+            except queue.Full:  # 10 000 commands pending: not plausible; the rest are dropped
+                detail = f"{type(command).__name__} (command {seq}): the queue is full"
+                self.events.add(sim_t, "command_dropped", detail)
+                del self._unapplied[seq]
+                continue
+            self._resent.add(seq)
 
     def _supervise(self) -> None:
         """Spawn, read, watch, restart (the thread the child's PR_SET_PDEATHSIG is tied to)."""
@@ -411,6 +447,12 @@ class SessionProcess:
         self._published_without_tick = 0 if ticks != self._last_seen_ticks else self._published_without_tick + 1
         self._last_seen_ticks = ticks
         self._snapshot = message.snapshot
+        applied = message.snapshot.commands_applied
+        if self._unapplied and min(self._unapplied) <= applied:
+            with self._send_lock:
+                for seq in [q for q in self._unapplied if q <= applied]:
+                    del self._unapplied[seq]
+                    self._resent.discard(seq)
         self.stats.last = message.loop
         self._published = True
         self._restarting = False
@@ -460,7 +502,10 @@ class SessionProcess:
         Raises:
             InputError: the queue is full, or there is no child (it is being restarted).
         """
-        return self._sender.send(command)
+        with self._send_lock:
+            seq = self._sender.send(command)
+            self._unapplied[seq] = command
+        return seq
 
     def result(self, seq: int) -> CommandResult | None:
         return self.results.get(seq)
