@@ -30,7 +30,7 @@ from app.server import protocol
 from app.server.geoms import body_meshes
 from app.server.protocol import Command, Snapshot
 from app.server.scene.handles import client_name, submit_quietly
-from app.server.scene.meshes import HANDLE_LINE_WIDTH, LINK_HANDLE_SCALE
+from app.server.scene.meshes import HANDLE_LINE_WIDTH, LINK_HANDLE_SCALE, place
 from app.server.state import ServerState
 
 log = logging.getLogger(__name__)
@@ -281,7 +281,7 @@ class LinkHandles:
                 if handle.dragging or client_id not in connected:
                     continue
                 b = self._shapes[handle.body].body
-                handle.gizmo.position = world_point(snap.body_pos[b], snap.body_quat[b], handle.point_body_m)
+                place(handle.gizmo, world_point(snap.body_pos[b], snap.body_quat[b], handle.point_body_m))
 
     def on_disconnect(self, client_id: int) -> None:
         with self._lock:

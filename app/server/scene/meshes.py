@@ -36,6 +36,11 @@ ABS_FRAME_RGB = {"actual": (240, 200, 0), "desired": (255, 255, 255)}  # the des
 HAND_LINE_RED_AT_M = 0.01
 HAND_LINE_RGB = ((45, 45, 55), (235, 160, 0), (220, 0, 150))  # 0, half, full HAND_LINE_RED_AT_M
 HAND_LINE_THICKNESS = 0.008
+#: A node is moved in the browsers only when it moved by more than this [m] (or a component of its unit
+#: quaternion by POSE_DEADBAND, about 0.01 degree): far below a pixel, while the held arms' sub-pixel
+#: tremor, sent as it is, redraws every browser's scene (software WebGL: a whole core) 30 times a second.
+POSE_DEADBAND_M = 1e-4
+POSE_DEADBAND = 1e-4
 #: The desired TCPs' ghosts: translucent white spheres, clear against the orange arms, the dark
 #: payloads and the table, and in no gizmo's or force arrow's colour.
 GHOST_RADIUS_M = 0.065  # wider than the payload, so it shows around the hand
@@ -218,8 +223,7 @@ def update_nodes(nodes: RobotNodes, snap: Snapshot, show_abs_frames: bool) -> No
     nodes.last_tick = snap.tick
     for name, frame in nodes.body_frames.items():
         b = nodes.body_ids[name]
-        frame.position = snap.body_pos[b]
-        frame.wxyz = snap.body_quat[b]
+        place(frame, snap.body_pos[b], snap.body_quat[b])
     for i, arm in enumerate(ARMS):
         for kind, forces, offset in (
             ("applied", snap.applied_n, 0.0),
@@ -229,20 +233,39 @@ def update_nodes(nodes: RobotNodes, snap: Snapshot, show_abs_frames: bool) -> No
             show = float(np.linalg.norm(forces[i])) >= FORCE_HIDE_BELOW_N
             if show:
                 head = snap.tcp_m[i] + np.array([0.0, 0.0, ARROW_LIFT_M])
-                arrow.points = force_arrow_points(head, forces[i], side_offset_m=offset)
+                set_line(arrow, force_arrow_points(head, forces[i], side_offset_m=offset))
             arrow.visible = show
     if snap.tcp_d_m is not None:
         for i, arm in enumerate(ARMS):
-            nodes.ghosts[arm].position = snap.tcp_d_m[i]
+            place(nodes.ghosts[arm], snap.tcp_d_m[i])
     if nodes.hand_line is not None:
-        nodes.hand_line.points = snap.tcp_m[None].astype(np.float32)
-        nodes.hand_line.colors = np.broadcast_to(
-            np.array(hand_line_rgb(snap.e_rel_m), dtype=np.uint8), (1, 2, 3)
-        ).copy()
+        set_hand_line(nodes.hand_line, snap.tcp_m, snap.e_rel_m)
     if show_abs_frames:
         for kind, (p, R) in (("actual", snap.abs_pose), ("desired", snap.abs_pose_d)):
-            nodes.abs_frames[kind].position = p
-            nodes.abs_frames[kind].wxyz = vtf.SO3.from_matrix(R).wxyz
+            place(nodes.abs_frames[kind], p, vtf.SO3.from_matrix(R).wxyz)
+
+
+def place(node: viser.SceneNodeHandle, position: np.ndarray, wxyz: np.ndarray | None = None) -> None:
+    """Move a scene node to position [m] (and orientation wxyz), each only beyond its deadband (POSE_DEADBAND_M)."""
+    if np.abs(position - node.position).max() > POSE_DEADBAND_M:
+        node.position = position
+    if wxyz is not None and np.abs(wxyz - node.wxyz).max() > POSE_DEADBAND:
+        node.wxyz = wxyz
+
+
+def set_line(line: viser.LineSegmentsHandle | viser.ArrowsHandle, points: np.ndarray) -> None:
+    """Give line segments (or arrows) new end points (segments, 2, 3) [m], once one moved beyond POSE_DEADBAND_M."""
+    if points.shape != line.points.shape or np.abs(points - line.points).max() > POSE_DEADBAND_M:
+        line.points = points.astype(np.float32)
+
+
+def set_hand_line(line: viser.LineSegmentsHandle, tcp_m: np.ndarray, e_rel_m: float) -> None:
+    """The line between the hands (2, 3) [m], coloured by the relative error (hand_line_rgb); both sent
+    only when they change (set_line)."""
+    set_line(line, tcp_m[None])
+    rgb = np.array(hand_line_rgb(e_rel_m), dtype=np.uint8)
+    if not np.array_equal(np.asarray(line.colors).reshape(-1, 3)[0], rgb):
+        line.colors = np.broadcast_to(rgb, (1, 2, 3)).copy()
 
 
 def set_abs_frames_visible(nodes: RobotNodes, visible: bool) -> None:

@@ -19,7 +19,7 @@ import viser
 
 from app.robot import ARMS
 from app.server.protocol import RigState, Snapshot
-from app.server.scene.meshes import LABEL_HEIGHT_M, add_geom, hand_line_rgb
+from app.server.scene.meshes import LABEL_HEIGHT_M, add_geom, hand_line_rgb, place, set_hand_line
 
 #: Side by side: each follower this much further along -y than the one before [m] (the arms span 0.8 m).
 RIG_SPACING_M = 1.25
@@ -161,10 +161,8 @@ def update_rig_nodes(nodes: RigNodes, snap: Snapshot, table: bool) -> None:
             label.visible = not overlay
     for r, frames, line in zip(snap.rigs[1:], nodes.frames, nodes.lines, strict=True):
         for b, frame in frames.items():
-            frame.position = r.body_pos[b]
-            frame.wxyz = r.body_quat[b]
-        line.points = r.tcp_m[None].astype(np.float32)
-        line.colors = np.broadcast_to(np.array(hand_line_rgb(r.e_rel_m), dtype=np.uint8), (1, 2, 3)).copy()
+            place(frame, r.body_pos[b], r.body_quat[b])
+        set_hand_line(line, r.tcp_m, r.e_rel_m)
     if table and nodes.table is not None:
         nodes.table.content = table_markdown(snap.rigs)
 

@@ -26,7 +26,7 @@ from app.server.proxy import close_share_feature, guarded_internal_port
 from app.server.scene.gui import SceneGui
 from app.server.scene.handles import ForceHandles
 from app.server.scene.link_handles import LinkHandles
-from app.server.scene.meshes import RobotNodes, build_robot_nodes, set_abs_frames_visible, update_nodes
+from app.server.scene.meshes import RobotNodes, build_robot_nodes, place, set_abs_frames_visible, update_nodes
 from app.server.scene.rigs import RigNodes, build_rig_nodes, framing_points, update_rig_nodes
 from app.server.session import SessionAPI
 from app.server.state import ServerState
@@ -270,7 +270,7 @@ class SceneServer:
             update_rig_nodes(self.rig_nodes, snap, gui)
             connected = set(server.get_clients())  # a leaving client is dropped there before our callback
             for gizmo, i in self.handles.idle_gizmos(connected):
-                gizmo.position = snap.tcp_m[i]
+                place(gizmo, snap.tcp_m[i])
             self.links.refresh(snap, connected)
         if gui:
             self.gui.sync(session, snap)
