@@ -46,7 +46,7 @@ from serving import (
     wait_until,
 )
 
-from app.bench.server import CAMERA_MESSAGE, SceneClient, free_port
+from app.bench.server import CAMERA_MESSAGE, SceneClient, decode_window, free_port
 from app.cli import main as cli_main
 from app.robot import Robot
 from app.server.columns import log_columns
@@ -893,3 +893,43 @@ def ctrl_c_while_recording(server: Served, columns: list[str]) -> None:
     assert all(math.isfinite(float(v)) for v in lines[-1].split(","))
     log = server.log_text()
     assert f"closed the recording {run_id}" in log and "stopped" in log
+
+
+def test_a_still_scene_sends_no_poses_and_a_moving_one_does(server: Server) -> None:
+    """The finding: with the trajectory stopped, the held arms' sub-pixel tremor still sent about 300 pose
+    messages a second to every browser, each a redraw (software WebGL: a whole core). Counted per 1000 of
+    the loop's ticks: stopped, at most a handful (a settling arm); playing, the bodies move."""
+    wait_until_quiet(server)
+    set_playing(server.client, False)
+    wait_ticks(server.tick, 1000)  # settled
+
+    async def poses_per_1000_ticks(ticks: int) -> float:
+        c = SceneClient(server.port)
+        await c.connect()
+        await c.send_camera()
+        await c.wait_for_gui("K_q [Nm/rad]")  # the scene is built and this client has its handles
+        await c.receive(0.5)
+        start, count, deadline = server.tick(), 0, time.monotonic() + HANG_S
+        while server.tick() < start + ticks and time.monotonic() < deadline:
+            try:
+                data = await asyncio.wait_for(c.ws.recv(), timeout=1.0)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(data, bytes):
+                count += sum(
+                    m.get("type") in ("SetPositionMessage", "SetOrientationMessage")
+                    and str(m.get("name", "")).startswith("/robot/")
+                    for m in decode_window(data)
+                )
+        elapsed = server.tick() - start
+        await c.close()
+        return 1000.0 * count / max(elapsed, 1)
+
+    try:
+        still = asyncio.run(poses_per_1000_ticks(2000))
+        set_playing(server.client, True)
+        moving = asyncio.run(poses_per_1000_ticks(2000))
+    finally:
+        set_playing(server.client, True)
+    assert still <= 20.0, still  # was about 300
+    assert moving > still and moving > 20.0, (moving, still)
