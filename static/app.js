@@ -41,6 +41,9 @@
     gainLimits: {},
     gainsPending: 0,
     translationPending: 0,
+    compareShown: null, // the compare list the field last showed (set only when the rigs change)
+    switchingCompare: false,
+    compareNote: "", // the last switch's answer ("Apply compare: done: ..." or "... refused: <reason>")
     signal: { run: null, columns: [], recording: false, keyChosen: false, generation: 0 },
   };
 
@@ -98,6 +101,7 @@
     if (variantEnum.length) ui.variants = variantEnum;
     ui.translations = enumOf(models, "SwitchesRequest", "vft_translation");
     buildTranslation();
+    buildCompareVariants();
     buildGains(models.GainsUpdate);
     showKeys();
     const decimation = prop("RecordingRequest", "decimation");
@@ -251,6 +255,7 @@
     if (st.load_kg) parts.push(`load: left ${fmt(st.load_kg.left, 2)} kg, right ${fmt(st.load_kg.right, 2)} kg`);
     if (st.cmp) parts.push(`CMP running: ${st.cmp}`);
     $("plant-state").textContent = parts.length ? parts.join(" · ") : "";
+    showCompare(st.rigs || []);
     if (st.cmp) {
       const run = $("cmp-run");
       if (document.activeElement !== run && [...run.options].some((o) => o.value === st.cmp)) run.value = st.cmp;
@@ -628,7 +633,74 @@
     stop: "Stop trajectory",
     push: "Push",
     paper_push: "Replay the paper's push",
+    compare: "Apply compare",
+    compare_off: "One rig",
   };
+
+  // -- compare mode (POST /api/control {action: "compare"}, as the scene panel's "Apply compare") -----
+  // The compare list of the rigs in /api/state: each rig's variant (the main rig's name when its
+  // switches form none), "" for one rig (as app/server/scene/gui.py compare_text).
+  const compareText = (rigs) => rigs.map((r) => r.variant || r.name).join(",");
+
+  function buildCompareVariants() {
+    const box = $("compare-variants");
+    box.innerHTML = "";
+    ui.variants.forEach((v) => {
+      const b = document.createElement("button");
+      b.type = "button";
+      b.textContent = `+ ${v}`;
+      b.dataset.variant = v;
+      b.disabled = !ui.enabled;
+      b.addEventListener("click", () => {
+        const field = $("compare-list");
+        const items = field.value.split(",").map((t) => t.trim()).filter((t) => t);
+        field.value = [...items, v].join(",");
+      });
+      box.appendChild(b);
+    });
+  }
+
+  function showCompare(rigs) {
+    if (ui.switchingCompare) return;
+    const text = compareText(rigs);
+    const now = rigs.length
+      ? `running ${rigs.length} rigs: ${rigs.map((r, i) => (i === 0 ? `${r.name} (main)` : r.name)).join(", ")}`
+      : "one rig (list variants and apply to compare them side by side)";
+    $("compare-state").textContent = ui.compareNote ? `${now} · ${ui.compareNote}` : now;
+    if (text !== ui.compareShown) { // only when the rigs change: never over what someone is typing
+      ui.compareShown = text;
+      $("compare-list").value = text;
+    }
+  }
+
+  async function switchCompare(text) {
+    const name = LABELS[text.trim() ? "compare" : "compare_off"];
+    ui.switchingCompare = true;
+    $("compare-state").textContent = "switching: the control loop restarts with the new rigs (seconds)…";
+    say(`${name}: switching…`, "");
+    try {
+      const r = await api("POST", "/api/control", { action: "compare", compare: text });
+      const now = r.rigs.length ? `${r.rigs.length} rigs (${r.rigs.map((x) => x.name).join(", ")})` : "one rig";
+      const stopped = r.stopped_recording ? `; recording ${r.stopped_recording} stopped (its log is complete)` : "";
+      ui.compareNote = `${name}: done: ${now}${stopped}`;
+      say(ui.compareNote, "ok");
+      ui.switchingCompare = false;
+      showCompare(r.rigs);
+    } catch (err) {
+      ui.compareNote = `${name} refused: ${err.message}`;
+      say(ui.compareNote, "error");
+      ui.switchingCompare = false;
+      $("compare-state").textContent = ui.compareNote;
+    }
+  }
+
+  function wireCompare() {
+    $("compare-form").addEventListener("submit", (ev) => {
+      ev.preventDefault();
+      switchCompare($("compare-list").value);
+    });
+    $("btn-compare-off").addEventListener("click", () => switchCompare(""));
+  }
 
   async function control(action) {
     const name = LABELS[action] || action;
@@ -930,6 +1002,7 @@
     wirePush();
     wireRecording();
     wirePlant();
+    wireCompare();
     wireSignal();
     showKeys();
     listenForKeys(window);

@@ -72,6 +72,20 @@ def parse_compare(text: str) -> tuple[RigSpec, ...]:
     return tuple(specs)
 
 
+def parse_compare_choice(text: str) -> tuple[RigSpec, ...]:
+    """A compare list chosen while the demo runs (the page, the scene panel, POST /api/control
+    ``{"action": "compare"}``): blank is one rig, out of compare mode (``()``); anything else is
+    :func:`parse_compare`'s (with its errors). "none" is a variant (every term off), not "no compare"."""
+    return () if not str(text).strip() else parse_compare(text)
+
+
+def describe_rigs(specs: Sequence[RigSpec]) -> str:
+    """The rigs in words: "3 rigs (rec, biman, entire)", or "one rig" out of compare mode."""
+    if not specs:
+        return "one rig"
+    return f"{len(specs)} rig{'s' if len(specs) > 1 else ''} ({', '.join(s.name for s in specs)})"
+
+
 class _Member:
     """One rig of the set with its one-row terms table and its push peaks."""
 

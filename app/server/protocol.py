@@ -375,7 +375,9 @@ class TickBeat:
 # -- between the loop process and the web side (app.server.remote) ---------------------------------
 @dataclass(frozen=True)
 class StopLoop:
-    """Tells the loop process to stop (closing a recording in progress)."""
+    """Tells the loop process to stop, closing a recording in progress with reason (its log's end)."""
+
+    reason: str = "stopped"
 
 
 class Published(NamedTuple):

@@ -16,6 +16,12 @@ ticks for :data:`HUNG_S`; an event says so and a recording it had open is marked
 says so in words, and :meth:`SessionProcess.restart` (``POST /api/control {"action": "restart"}``)
 starts it again.
 
+Compare mode is switched the same way, by the same supervisor (:meth:`SessionProcess.switch_compare`,
+``POST /api/control {"action": "compare"}``): the child is asked to stop (it closes a recording with
+the switch as its reason, so the log is complete), and the next child starts with the new rigs, the
+same CMP and the carried controller settings and payload. That restart is no death: it costs no
+restart budget and marks no recording interrupted (unless the old child had to be killed).
+
 The child never outlives the server: the kernel sends it SIGTERM when the supervising thread dies
 (``PR_SET_PDEATHSIG``; SIGKILL of the server included), it also checks its parent pid at every
 publication, and it never waits on its output pipe (``cancel_join_thread``, ``put_nowait``), so a full
@@ -37,9 +43,10 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.control import ControllerConfig
 from app.errors import InputError
-from app.robot import Robot, RobotConfig
-from app.server.compare import RigSpec
+from app.robot import ARMS, Robot, RobotConfig
+from app.server.compare import RigSpec, describe_rigs
 from app.server.lineage import die_with_parent
 from app.server.pacing import SUMMARY_KEYS
 from app.server.protocol import (
@@ -94,7 +101,10 @@ class LoopSpec:
     cmp_path: the CMP file; runs_folder: where recordings go; load_kg, redundant: the plant's
     RobotConfig; limits: the recording limits; parent_pid: the server process, whose death ends the loop;
     run_t0_s: where the run's monotonic time goes on from (the last one a dead child published);
-    compare: compare mode's rigs (app.server.compare), empty for one rig.
+    compare: compare mode's rigs (app.server.compare), empty for one rig;
+    config: the main rig's controller settings (None: the defaults; in compare mode its switches are
+        the first rig's variant, see LiveSession); payload_kg: the plant's payload per arm (left, right)
+        [kg] on every rig (None: the model's). Both carry a user's settings across a switch of compare mode.
     """
 
     cmp_path: str
@@ -105,6 +115,8 @@ class LoopSpec:
     parent_pid: int
     run_t0_s: float = 0.0
     compare: tuple[RigSpec, ...] = ()
+    config: ControllerConfig | None = None
+    payload_kg: tuple[float, float] | None = None
 
 
 def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
@@ -136,7 +148,13 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
         cmp_name=Path(spec.cmp_path).stem,
         run_t0_s=spec.run_t0_s,
         compare=spec.compare,
+        config=spec.config,
     )
+    if spec.payload_kg is not None:  # before the loop thread starts: nothing else touches the rigs yet
+        for rig in session.rigs:
+            for arm, kg, now in zip(ARMS, spec.payload_kg, rig.plant.load_kg(), strict=True):
+                if kg != now:
+                    rig.plant.set_load(arm, kg)
     session.start()
     sent_event = sent_result = 0
     n = 0
@@ -154,6 +172,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
                 except queue.Empty:
                     break
                 if isinstance(item, StopLoop):
+                    reason = item.reason
                     return
                 seq, cmd = item
                 with contextlib.suppress(InputError):  # a full queue: answered as refused
@@ -258,6 +277,13 @@ class SessionProcess:
         self._last_seen_ticks = 0
         self._restart_lock = threading.Lock()
         self.restart_count = 0
+        self._config: ControllerConfig | None = None  # carried into the next child (switch_compare)
+        self._payload_kg: tuple[float, float] | None = None
+        self._commands: Any = None  # the running child's command queue
+        self._spawns = 0  # children spawned so far
+        self._switch_lock = threading.Lock()  # one switch of compare mode at a time
+        #: a switch of compare mode under way: (the spawn that runs the new rigs, what health says meanwhile)
+        self._switch: tuple[int, str] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, timeout_s: float = 120.0) -> None:
@@ -297,6 +323,61 @@ class SessionProcess:
             self._supervisor = threading.Thread(target=self._supervise, name="session-supervisor", daemon=True)
             self._supervisor.start()
 
+    def switch_compare(
+        self,
+        compare: tuple[RigSpec, ...],
+        config: ControllerConfig | None = None,
+        payload_kg: tuple[float, float] | None = None,
+        cmp_path: Path | None = None,
+        timeout_s: float = 60.0,
+    ) -> bool:
+        """Run the loop with other rigs: compare mode's (the main one first), or one rig for ``()``.
+
+        The running child is asked to stop (closing a recording in progress, the switch as its reason)
+        and the supervisor starts the next one with these rigs, the controller settings config (the
+        main rig's), the payload per arm [kg] and the CMP file cmp_path (None: the same as before).
+        Waits until the new child published its first state (at most timeout_s [s]).
+
+        Returns:
+            Whether the new child published within timeout_s (if not, health says why).
+
+        Raises:
+            InputError: another switch is under way. RuntimeError: no loop runs to be switched (health's
+                reason in the message).
+        """
+        if not self._switch_lock.acquire(blocking=False):
+            raise InputError("compare mode is being switched already; try again when that is done")
+        try:
+            with self._restart_lock:
+                proc, commands = self._proc, self._commands
+                alive = proc is not None and proc.is_alive() and self._supervisor is not None
+                if self._stopping.is_set() or self._failed is not None or not alive or self._restarting:
+                    raise RuntimeError(self.health().reason or "the control loop is not running")
+                target = self._spawns + 1
+                self.compare, self._config, self._payload_kg = tuple(compare), config, payload_kg
+                if cmp_path is not None:
+                    self._cmp_path = cmp_path
+                why = f"compare mode is switched: the control loop restarts with {describe_rigs(self.compare)}"
+                self._switch = (target, why)
+                self._sender.target = None  # the old child takes no more commands
+                sim_t = self._snapshot.run_t_s if self._snapshot is not None else 0.0
+                self.events.add(sim_t, "compare", why)
+                try:
+                    commands.put(StopLoop(f"stopped: {why}"), timeout=1.0)
+                except (queue.Full, OSError, ValueError):
+                    proc.kill()  # it does not read its queue: the supervisor sees it die and starts the next
+            deadline = time.monotonic() + timeout_s
+            while self._spawns_published < target and self._failed is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            return self._spawns_published >= target
+        finally:
+            self._switch_lock.release()
+
+    @property
+    def _spawns_published(self) -> int:
+        """The newest spawn that has published (the spawn count, once the running child published)."""
+        return self._spawns if self._published else self._spawns - 1
+
     @property
     def pid(self) -> int | None:
         """The child's process id (None before it started)."""
@@ -309,6 +390,8 @@ class SessionProcess:
     def health(self) -> LoopHealth:
         if self._failed is not None:
             return LoopHealth(False, "failed", self._failed, None)
+        if self._switch is not None:
+            return LoopHealth(False, "restarting", self._switch[1], None)
         alive = self._proc is not None and self._proc.is_alive()
         if self._restarting or (alive and not self._published):
             return LoopHealth(False, "restarting", "the control loop died and is being restarted", None)
@@ -331,6 +414,8 @@ class SessionProcess:
                     os.getpid(),
                     self._snapshot.run_t_s if self._snapshot is not None else 0.0,
                     self.compare,
+                    self._config,
+                    self._payload_kg,
                 ),
                 commands,
                 out,
@@ -340,6 +425,8 @@ class SessionProcess:
             daemon=True,
         )
         proc.start()
+        self._spawns += 1
+        self._commands = commands
         self._beat = TickBeat(beat)
         self._published_without_tick = self._last_seen_ticks = 0
         self._sender.target = commands
@@ -358,6 +445,9 @@ class SessionProcess:
                 return
             self._restarting = True
             self._sender.target = None  # nothing more for the dead child's queue (submit refuses meanwhile)
+            if self._switch is not None and self._spawns < self._switch[0]:
+                self._after_switch(proc, cause)  # the old rigs' child ended for a switch: no death
+                continue
             self._after_death(proc, cause)
             if self._failed is not None:
                 return
@@ -414,6 +504,8 @@ class SessionProcess:
         self.stats.last = message.loop
         self._published = True
         self._restarting = False
+        if self._switch is not None and self._spawns >= self._switch[0]:
+            self._switch = None  # the new rigs' child is up
         self._last_publish = time.monotonic()
         for e in message.events:
             self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
@@ -422,6 +514,15 @@ class SessionProcess:
         if message.history is not None:
             self._history = message.history
         self._ready.set()
+
+    def _after_switch(self, proc: Any, cause: str) -> None:
+        """The old child ended for a switch of compare mode; a recording it had open is complete, unless
+        it had to be killed (then it is marked interrupted, as after a death)."""
+        proc.join(timeout=5.0)
+        snap = self._snapshot
+        if proc.exitcode != 0 and snap is not None and snap.recording is not None:
+            self.runs.mark_interrupted(snap.recording, f"the control loop process was stopped to switch ({cause})")
+        log.info("the control loop process ended for a switch of compare mode (%s)", cause)
 
     def _after_death(self, proc: Any, cause: str) -> None:
         snap = self._snapshot

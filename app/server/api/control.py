@@ -1,17 +1,28 @@
-"""Routes tagged ``control``: switches, gains, pause/reset/play/step/restart, scripted pushes, the
-payload and the running CMP. Commands are taken while the loop lives, even while it stalls: then they
-wait in its queue and the answer is 202 with ``queued: true``."""
+"""Routes tagged ``control``: switches, gains, pause/reset/play/step/restart, compare mode, scripted
+pushes, the payload and the running CMP. Commands are taken while the loop lives, even while it stalls:
+then they wait in its queue and the answer is 202 with ``queued: true``.
+
+Compare mode is switched by :func:`switch_compare`, the one path for ``POST /api/control {"action":
+"compare", "compare": "rec,biman,entire"}`` and the scene panel: the list is checked by
+app.server.compare.parse_compare_choice (400 with the reason, nothing changes), and the supervised loop
+process restarts with the new rigs (app.server.remote.SessionProcess.switch_compare). What is kept: the
+CMP running, the gains, what tau_vft copies, the expected torque, tau_hold, the payload per arm, and the
+main rig's switches going back to one rig (in compare mode the main rig runs the list's first variant).
+What is not: the rigs restart at the start of the task, playing and not paused, with no drag or push
+(a reset); a recording in progress is stopped first, its log complete (``stopped_recording``).
+"""
 
 from __future__ import annotations
 
 import time
 from dataclasses import fields, replace
-from typing import Any
+from typing import Any, NamedTuple, cast
 
 from fastapi import APIRouter, HTTPException, Request, Response
 
-from app.control import VARIANTS, Gains, Switches, reference_from_cmp, variant_of
-from app.errors import InputError, ModelMismatchError
+from app.control import VARIANTS, ControllerConfig, Gains, Switches, VftTranslation, reference_from_cmp, variant_of
+from app.control.config import ExpectedTorque
+from app.errors import BimanualCmpError, InputError, ModelMismatchError
 from app.server.api.cmps import cache_of, stored_cmp
 from app.server.api.common import (
     CommandSession,
@@ -39,9 +50,11 @@ from app.server.api.schemas import (
     LoadResponse,
     PushRequest,
     PushResponse,
+    RigName,
     SwitchesRequest,
     SwitchesResponse,
 )
+from app.server.compare import RigSpec, describe_rigs, parse_compare_choice
 from app.server.protocol import (
     Command,
     Pause,
@@ -56,6 +69,8 @@ from app.server.protocol import (
     SetTranslation,
     StepTick,
 )
+from app.server.remote import SessionProcess
+from app.server.state import ServerState
 from app.sim import PushProfile
 
 router = APIRouter(prefix="/api", tags=["control"], responses=SESSION_RESPONSES)
@@ -128,11 +143,78 @@ def post_gains(s: CommandSession, body: GainsUpdate, response: Response) -> Gain
     return GainsResponse(gains=gains_model(s.snapshot().gains), applied=applied, queued=queued(response, applied))
 
 
+class CompareSwitched(NamedTuple):
+    """What a switch of compare mode did: the rigs now (the main one first; empty: one rig), the
+    recording it stopped (None: there was none), and whether the loop restarted (False: it already ran
+    those rigs)."""
+
+    rigs: tuple[RigSpec, ...]
+    stopped_recording: str | None
+    restarted: bool
+
+    def describe(self) -> str:
+        stopped = ""
+        if self.stopped_recording:
+            stopped = f"; recording {self.stopped_recording} stopped (its log is complete)"
+        now = "now runs" if self.restarted else "already ran"
+        return f"the loop {now} {describe_rigs(self.rigs)}{stopped}"
+
+
+def switch_compare(state: ServerState, text: str) -> CompareSwitched:
+    """Switch compare mode to the rigs of a compare list (blank: one rig); see the module docstring.
+
+    Waits until the restarted loop ticks (RESTART_WAIT_S at most).
+
+    Raises:
+        HTTPException: 400 a list parse_compare_choice refuses (nothing changes); 409 a loop run
+            in-process (its rigs are chosen at its start) or a switch already under way; 503 no loop
+            runs, or the restarted one does not tick in time (the reason).
+    """
+    try:
+        specs = parse_compare_choice(text)
+    except BimanualCmpError as exc:
+        raise HTTPException(status_code=400, detail=str(exc)) from exc
+    s = live_session(state)
+    if not isinstance(s, SessionProcess):
+        raise HTTPException(
+            status_code=409,
+            detail="this server's loop runs in-process, its rigs chosen when it started; compare mode is "
+            "switched live only with the supervised loop process of python -m app serve",
+        )
+    snap = s.snapshot()
+    if specs == s.compare:
+        return CompareSwitched(specs, None, False)
+    config = ControllerConfig(
+        gains=snap.gains,
+        switches=snap.switches,
+        expected_torque=cast(ExpectedTorque, snap.expected_torque),
+        vft_translation=cast(VftTranslation, snap.vft_translation),
+    )
+    running = state.data_dir / f"{snap.cmp}.npz" if snap.cmp else None
+    try:
+        published = s.switch_compare(
+            specs, config, snap.load_kg, running if running is not None and running.is_file() else None, RESTART_WAIT_S
+        )
+    except InputError as exc:  # another switch is under way
+        raise HTTPException(status_code=409, detail=str(exc)) from exc
+    except RuntimeError as exc:  # no loop runs to be switched
+        raise HTTPException(status_code=503, detail=str(exc)) from exc
+    deadline = time.monotonic() + RESTART_WAIT_S
+    while published and not s.health().ready and time.monotonic() < deadline:
+        time.sleep(0.05)
+    live_session(state)  # 503 with the reason if the new loop does not tick
+    return CompareSwitched(specs, snap.recording, True)
+
+
 @router.post("/control", response_model=ControlResponse, responses=QUEUED_RESPONSES)
 def post_control(state: State, body: ControlRequest, response: Response) -> ControlResponse:
     """pause / resume the simulation, reset it (the trajectory plays from the start), play / stop the
     trajectory, step one control tick while paused; restart recovers a control loop that failed (or
-    restarts a running one), without restarting the server, and answers once it ticks again."""
+    restarts a running one), without restarting the server, and answers once it ticks again; compare
+    switches compare mode (the loop restarts with the rigs of ``compare``, blank: one rig) and answers
+    once the new rigs tick, with their list in ``rigs`` (400: a list that is refused, nothing changes;
+    409: a switch under way, or a loop run in-process)."""
+    stopped: str | None = None
     if body.action == "restart":
         session = state.session
         if session is None:
@@ -143,6 +225,9 @@ def post_control(state: State, body: ControlRequest, response: Response) -> Cont
             time.sleep(0.05)
         s = live_session(state)  # 503 with the reason if it still does not tick
         applied = True
+    elif body.action == "compare":
+        stopped = switch_compare(state, body.compare or "").stopped_recording
+        s, applied = live_session(state), True
     else:
         s = commanded_session(state)
         applied = submit(s, CONTROL_COMMANDS[body.action])
@@ -155,6 +240,8 @@ def post_control(state: State, body: ControlRequest, response: Response) -> Cont
         traj_t_s=finite(snap.traj_t_s),
         applied=applied,
         queued=queued(response, applied),
+        rigs=[RigName(name=r.name, variant=r.variant) for r in snap.rigs],
+        stopped_recording=stopped,
     )
 
 

@@ -27,6 +27,7 @@ from app.control import GAIN_LIMITS, TERM_HELP, VARIANTS, VFT_TRANSLATIONS, Gain
 from app.control.config import ExpectedTorque
 from app.robot import ARMS, MAX_LOAD_KG
 from app.server.columns import DEFAULT_DECIMATION
+from app.server.compare import MAX_RIGS
 from app.server.runlog import MAX_NOTE_CHARS, RUN_ID_PATTERN
 from app.server.security import MAX_BODY_BYTES
 from app.sim import MAX_PUSH_START_S, PushProfile
@@ -360,14 +361,37 @@ class GainsResponse(BaseModel):
     queued: bool = Field(default=False, description="the loop is behind: the change waits in its queue (202)")
 
 
-ControlAction = Literal["pause", "resume", "reset", "play", "stop", "step", "restart"]
+ControlAction = Literal["pause", "resume", "reset", "play", "stop", "step", "restart", "compare"]
+#: The longest compare list a request may carry (MAX_RIGS names and their commas fit easily).
+MAX_COMPARE_CHARS = 200
 
 
 class ControlRequest(RequestModel):
     """pause/resume the simulation, reset it to the start of the task (the trajectory plays), play/stop
-    the trajectory, step one control tick while paused, restart a control loop that failed."""
+    the trajectory, step one control tick while paused, restart a control loop that failed; compare
+    switches compare mode (``compare``: the rigs' variants, blank for one rig)."""
 
     action: ControlAction
+    compare: StrictStr | None = Field(
+        None,
+        max_length=MAX_COMPARE_CHARS,
+        description=f"with action compare only: a comma-separated list of up to {MAX_RIGS} variants "
+        f"({', '.join(VARIANTS)}), one rig each, the main rig first, as serve --compare takes it; "
+        "blank: one rig (out of compare mode). The loop restarts with them, from the start of the task.",
+    )
+
+    @model_validator(mode="after")
+    def compare_with_its_action(self) -> ControlRequest:
+        if (self.action == "compare") != (self.compare is not None):
+            raise ValueError('compare goes with action "compare" (and that action needs it; blank: one rig)')
+        return self
+
+
+class RigName(BaseModel):
+    """A rig of compare mode by name and variant."""
+
+    name: str
+    variant: str | None = Field(description="the paper's variant its switches form (null: a mix that is none)")
 
 
 class ControlResponse(BaseModel):
@@ -380,6 +404,12 @@ class ControlResponse(BaseModel):
     traj_t_s: float
     applied: bool
     queued: bool = Field(default=False, description="the loop is behind: the change waits in its queue (202)")
+    rigs: list[RigName] = Field(
+        default_factory=list, description="compare mode's rigs now, the main one first; empty: one rig"
+    )
+    stopped_recording: str | None = Field(
+        None, description="action compare: the recording the switch stopped (its log is complete), if any"
+    )
 
 
 class PushRequest(RequestModel):

@@ -10,7 +10,9 @@ The panel and the landing page (static/app.js) are two faces of one control path
 send what ``/api/control`` sends for the same action (app.server.api.control.CONTROL_COMMANDS), values
 are checked by the config dataclasses (Gains, PushProfile), and every command's acknowledgement is
 the API's (sent, then applied by the loop or refused with its reason, app.server.api.common), shown
-in the panel's "Last command" line. Both use the names in LABELS and list the keys in KEYS.
+in the panel's "Last command" line. Both use the names in LABELS and list the keys in KEYS. Compare
+mode is switched through the API's own function (app.server.api.control.switch_compare), in a thread
+of its own (the loop restarts: seconds).
 """
 
 from __future__ import annotations
@@ -79,7 +81,16 @@ LABELS = {
     "stop": "Stop trajectory",
     "push": "Push",
     "paper_push": "Replay the paper's push",
+    "compare": "Apply compare",
+    "compare_off": "One rig",
 }
+#: The compare control's hint: what to type (the variants are app.control.VARIANTS).
+COMPARE_HINT = (
+    "Rigs side by side, one variant each, the main rig first: a comma-separated list of "
+    f"{', '.join(VARIANTS)} (e.g. rec,biman,entire; at most 8). Blank: one rig. "
+    "The loop restarts with them from the start of the task; the CMP, gains and load stay, "
+    "a recording in progress is stopped first."
+)
 #: The keys: (key, what it does). The page handles them, for itself and for the scene it embeds.
 KEYS = (
     ("Space", "pause / resume"),
@@ -155,6 +166,9 @@ class SceneGui:
     gui_step: viser.GuiButtonHandle
     gui_variants: viser.GuiButtonGroupHandle
     gui_downloads: viser.GuiMarkdownHandle
+    gui_compare: viser.GuiTextHandle
+    gui_compare_apply: viser.GuiButtonHandle
+    gui_compare_off: viser.GuiButtonHandle
 
     def __init__(self, state: ServerState, on_show_frames: Callable[[bool], None]) -> None:
         self._state = state
@@ -169,6 +183,7 @@ class SceneGui:
         self._acks: dict[str, int] = {}  # label -> the newest command sent under it, waiting for its ack
         self._ack_wake = threading.Condition(self._lock)
         self._ack_thread: threading.Thread | None = None
+        self._shown_rigs: str | None = None  # the compare list the panel last showed (compare_text)
 
     # -- building ----------------------------------------------------------------------------------
     def build_status(self, gui: viser.GuiApi) -> None:
@@ -200,6 +215,13 @@ class SceneGui:
             def _(event: viser.GuiEvent[viser.GuiDropdownHandle[str]]) -> None:
                 self.on_translation_changed(event.target.value)
 
+        with gui.add_folder("Compare mode", order=15):
+            self._shown_rigs = compare_text(snap)
+            self.gui_compare = gui.add_text("Rigs", self._shown_rigs, hint=COMPARE_HINT)
+            self.gui_compare_apply = gui.add_button(LABELS["compare"], hint=COMPARE_HINT)
+            self.gui_compare_apply.on_click(self._on_compare_event)
+            self.gui_compare_off = gui.add_button(LABELS["compare_off"], hint="out of compare mode: the main rig only")
+            self.gui_compare_off.on_click(self._on_compare_off_event)
         with gui.add_folder("Gains", order=20):
             for field in GAIN_SLIDERS:
                 limit = GAIN_LIMITS[field]
@@ -445,6 +467,36 @@ class SceneGui:
         self._send(session, f"variant {variant}", SetSwitches(VARIANTS[variant]))
         return VARIANTS[variant]
 
+    def _on_compare_event(self, _: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        self.on_compare_clicked()
+
+    def _on_compare_off_event(self, _: viser.GuiEvent[viser.GuiButtonHandle]) -> None:
+        self.on_compare_clicked("")
+
+    def on_compare_clicked(self, text: str | None = None) -> threading.Thread | None:
+        """Apply compare (the list in the panel, or text): the API's switch, in a thread of its own; its
+        answer ("done: ..." or "refused: <the API's reason>") shows in the "Last command" line."""
+        if self._state.session is None:
+            return None
+        chosen = str(self.gui_compare.value) if text is None else text
+        label = LABELS["compare" if chosen.strip() else "compare_off"]
+        self._show_ack(label, "switching: the control loop restarts with the new rigs (seconds)")
+        worker = threading.Thread(target=self._switch_compare, args=(label, chosen), name="scene-compare", daemon=True)
+        worker.start()
+        return worker
+
+    def _switch_compare(self, label: str, text: str) -> None:
+        from fastapi import HTTPException
+
+        from app.server.api.control import switch_compare  # the API's own path: one for both UIs
+
+        try:
+            done = switch_compare(self._state, text)
+        except HTTPException as exc:
+            self._show_ack(label, f"refused: {exc.detail}")
+            return
+        self._show_ack(label, f"done: {done.describe()}")
+
     def on_recording_clicked(self) -> None:
         session = self._state.session
         if session is not None:
@@ -558,6 +610,11 @@ class SceneGui:
         self.gui_pause.icon = viser.Icon.PLAYER_PLAY if snap.paused else viser.Icon.PLAYER_PAUSE
         self.gui_trajectory.label = LABELS["play"] if not snap.playing else LABELS["stop"]
         self.gui_recording.label = "Stop recording" if snap.recording else "Start recording"
+        rigs = compare_text(snap)
+        if rigs != self._shown_rigs:  # only when the rigs change: never over what someone is typing
+            self._shown_rigs = rigs
+            with self._syncing():
+                assign(self.gui_compare, rigs)
         self.gui_status.content = self.status_text()
         self.gui_metrics.content = metrics_text(session)
         self.gui_variant.content = variant_text(snap.switches)
@@ -580,6 +637,12 @@ class SceneGui:
         self.gui_plot_errors.data = (t, e_abs[-m:], e_rel[-m:])
         self.gui_plot_forces.data = (t, applied[-m:, 0], applied[-m:, 1], estimated[-m:, 0], estimated[-m:, 1])
         self.gui_plot_terms.data = (t, *(terms[-m:, k] for k in range(len(HISTORY_TERMS))))
+
+
+def compare_text(snap: Snapshot) -> str:
+    """The compare list of a snapshot's rigs, as the compare control takes it ("" for one rig): each
+    rig's variant (the main rig's name, its list entry, when its switches form none)."""
+    return ",".join(r.variant or r.name for r in snap.rigs)
 
 
 def variant_text(switches: Switches) -> str:

@@ -6,7 +6,9 @@ along -y per rig (to the right of the main rig on the initial camera) or, with t
 on the main rig as a translucent ghost; a label with its variant; and its own line between the
 hands, coloured by its relative error as the main rig's is. A panel folder says what compare mode
 does and shows a live Table I: the largest errors during the last push beside the paper's.
-Everything is built once; ``update`` only moves what exists.
+Everything is built once for a set of rigs; ``update`` only moves what exists. When compare mode is
+switched (the snapshot's rigs change), the scene thread removes these nodes (remove_rig_nodes) and
+builds the new rigs' (app.server.scene.server).
 """
 
 from __future__ import annotations
@@ -79,14 +81,22 @@ class RigNodes:
     meshes: list[list[viser.MeshHandle]] = field(default_factory=list)
     lines: list[viser.LineSegmentsHandle] = field(default_factory=list)
     labels: list[viser.LabelHandle] = field(default_factory=list)
+    folder: viser.GuiFolderHandle | None = None
     overlay: viser.GuiCheckboxHandle | None = None
     table: viser.GuiMarkdownHandle | None = None
     shown_overlay: bool = False
     last_tick: int = -1
+    built_for: tuple[str, ...] = ()  # the rigs these nodes show, the main one first (rig_names)
 
     @property
     def active(self) -> bool:
         return self.table is not None
+
+
+def rig_names(snap: Snapshot) -> tuple[str, ...]:
+    """The rigs a snapshot has, by name, as RigNodes.built_for holds them (empty for fewer than two: one
+    rig draws no follower)."""
+    return tuple(r.name for r in snap.rigs) if len(snap.rigs) >= 2 else ()
 
 
 def arm_bodies(model: mujoco.MjModel) -> list[int]:
@@ -97,8 +107,8 @@ def arm_bodies(model: mujoco.MjModel) -> list[int]:
 
 def build_rig_nodes(server: viser.ViserServer, model: mujoco.MjModel, snap: Snapshot) -> RigNodes:
     """The followers' meshes, labels and hand lines, and the compare panel (nothing without rigs)."""
-    nodes = RigNodes()
-    if len(snap.rigs) < 2:
+    nodes = RigNodes(built_for=rig_names(snap))
+    if not nodes.built_for:
         return nodes
     scene = server.scene
     bases = np.array([snap.body_pos[model.body(f"{arm}/base").id] for arm in ARMS])
@@ -136,13 +146,25 @@ def build_rig_nodes(server: viser.ViserServer, model: mujoco.MjModel, snap: Snap
         nodes.labels.append(
             scene.add_label(f"/rigs/{r.name}/label", rig_label(r, False), position=label_at, anchor="bottom-center")
         )
-    with server.gui.add_folder("Compare rigs", order=5):
+    nodes.folder = server.gui.add_folder("Compare rigs", order=5)
+    with nodes.folder:
         server.gui.add_markdown(COMPARE_HELP)
         nodes.overlay = server.gui.add_checkbox(
             "Overlay as ghosts", False, hint="draw the other rigs on the main one, translucent, instead of beside it"
         )
         nodes.table = server.gui.add_markdown(table_markdown(snap.rigs))
     return nodes
+
+
+def remove_rig_nodes(nodes: RigNodes) -> None:
+    """Remove what build_rig_nodes made: every follower's root (its frames, meshes, hand line and label
+    go with it), the main rig's label and the compare panel."""
+    for root in nodes.roots:
+        root.remove()
+    if nodes.labels:
+        nodes.labels[0].remove()
+    if nodes.folder is not None:
+        nodes.folder.remove()
 
 
 def update_rig_nodes(nodes: RigNodes, snap: Snapshot, table: bool) -> None:

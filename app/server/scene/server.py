@@ -5,7 +5,9 @@ CMP is still being learned) it shows the status and the learning progress only; 
 session appears it builds, once, the robot nodes (app.server.scene.meshes) and the control panel
 (app.server.scene.gui), and gives every client its force handles (app.server.scene.handles). An
 update thread then pushes poses at about 40 Hz and keeps the GUI in sync with the session a few
-times per second. Nothing is created in the update loop.
+times per second. Nothing is created in the 1 kHz loop: when compare mode is switched (the snapshot's
+rigs change), this update thread removes the other rigs' nodes and builds the new ones', and frames
+the camera for the new count; the main rig's nodes and handles stay.
 
 The session is only ever driven through ``session.submit`` and read through ``session.snapshot``,
 ``session.history``, ``session.metrics`` and ``session.recent_events``.
@@ -22,12 +24,20 @@ import numpy as np
 import viser
 
 from app.robot import SCENE_PATH
+from app.server.protocol import Snapshot
 from app.server.proxy import close_share_feature, guarded_internal_port
 from app.server.scene.gui import SceneGui
 from app.server.scene.handles import ForceHandles
 from app.server.scene.link_handles import LinkHandles
 from app.server.scene.meshes import RobotNodes, build_robot_nodes, set_abs_frames_visible, update_nodes
-from app.server.scene.rigs import RigNodes, build_rig_nodes, framing_points, update_rig_nodes
+from app.server.scene.rigs import (
+    RigNodes,
+    build_rig_nodes,
+    framing_points,
+    remove_rig_nodes,
+    rig_names,
+    update_rig_nodes,
+)
 from app.server.session import SessionAPI
 from app.server.state import ServerState
 
@@ -219,16 +229,30 @@ class SceneServer:
             self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
             self.links.attach(session.robot.mj_model, self.nodes.meshes)
             self.rig_nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
-            if max(len(snap.rigs), 1) != self._n_rigs:  # not what start() framed: frame the session's rigs
-                self._n_rigs = max(len(snap.rigs), 1)
-                camera = self.server.initial_camera
-                camera.position, camera.look_at = framing_camera(framing_points(home_points(), self._n_rigs))
-                for client in self.server.get_clients().values():
-                    client.camera.position, client.camera.look_at = camera.position, camera.look_at
+            self._frame(max(len(snap.rigs), 1))
             self.gui.build(self.server.gui, session)
             self._built.set()
         for client in self.server.get_clients().values():
             self._on_client_connect(client)
+
+    def _frame(self, n_rigs: int) -> None:
+        """Frame n_rigs rigs side by side, for new clients and every client now (unless already framed)."""
+        if n_rigs == self._n_rigs:
+            return
+        self._n_rigs = n_rigs
+        camera = self.server.initial_camera
+        camera.position, camera.look_at = framing_camera(framing_points(home_points(), n_rigs))
+        for client in self.server.get_clients().values():
+            client.camera.position, client.camera.look_at = camera.position, camera.look_at
+
+    def _rebuild_rigs(self, session: SessionAPI, snap: Snapshot) -> None:
+        """Compare mode was switched: the old rigs' nodes go, the new rigs' come, the camera frames them."""
+        with self._lock:
+            remove_rig_nodes(self.rig_nodes)
+            self.rig_nodes = RigNodes()  # nothing half-built is left behind if the build fails
+            self.rig_nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
+            self._frame(max(len(snap.rigs), 1))
+        log.info("the scene now shows %d rigs", max(len(snap.rigs), 1))
 
     def _set_frames_visible(self, visible: bool) -> None:
         set_abs_frames_visible(self.nodes, visible)
@@ -263,6 +287,8 @@ class SceneServer:
 
     def _update(self, session: SessionAPI, gui: bool, plots: bool) -> None:
         snap = session.snapshot()
+        if rig_names(snap) != self.rig_nodes.built_for:
+            self._rebuild_rigs(session, snap)
         self.handles.refresh(snap)
         server = self.server
         with server.atomic():
