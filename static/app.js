@@ -676,7 +676,7 @@
   async function switchCompare(text) {
     const name = LABELS[text.trim() ? "compare" : "compare_off"];
     ui.switchingCompare = true;
-    $("compare-state").textContent = "switching: the control loop restarts with the new rigs (seconds)…";
+    $("compare-state").textContent = "switching: the loop starts the new rigs…";
     say(`${name}: switching…`, "");
     try {
       const r = await api("POST", "/api/control", { action: "compare", compare: text });

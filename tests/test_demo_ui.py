@@ -382,12 +382,14 @@ def test_page_and_scene_use_the_same_names(page: Page, server: Server, browser: 
     assert page.locator("#btn-play").inner_text() == LABELS["stop" if playing else "play"]
     assert page.locator("#btn-reset").inner_text() == LABELS["reset"]
     assert page.locator("#btn-paper-push").inner_text() == LABELS["paper_push"]
+    assert page.locator("#btn-compare").inner_text() == LABELS["compare"]
+    assert page.locator("#btn-compare-off").inner_text() == LABELS["compare_off"]
     from test_browser_demo import open_scene
 
     scene = open_scene(browser, server, 1400, 900)  # type: ignore[arg-type]  # it needs .scene only
     try:
         sync_api = pytest.importorskip("playwright.sync_api")
-        for key in ("pause", "step", "reset", "push", "paper_push"):
+        for key in ("pause", "step", "reset", "push", "paper_push", "compare", "compare_off"):
             sync_api.expect(scene.get_by_role("button", name=LABELS[key], exact=True)).to_have_count(1)
         sync_api.expect(
             scene.get_by_role("button", name=LABELS["stop" if playing else "play"], exact=True)

@@ -388,6 +388,7 @@ class Published(NamedTuple):
     events: list[Event]
     results: list[CommandResult]
     history: dict[str, list[Any]] | None
+    switched: int = 0  # the switches of compare mode the process has made (app.server.remote.SwitchRigs)
 
 
 # -- health ----------------------------------------------------------------------------------------

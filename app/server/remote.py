@@ -16,11 +16,13 @@ ticks for :data:`HUNG_S`; an event says so and a recording it had open is marked
 says so in words, and :meth:`SessionProcess.restart` (``POST /api/control {"action": "restart"}``)
 starts it again.
 
-Compare mode is switched the same way, by the same supervisor (:meth:`SessionProcess.switch_compare`,
-``POST /api/control {"action": "compare"}``): the child is asked to stop (it closes a recording with
-the switch as its reason, so the log is complete), and the next child starts with the new rigs, the
-same CMP and the carried controller settings and payload. That restart is no death: it costs no
-restart budget and marks no recording interrupted (unless the old child had to be killed).
+Compare mode is switched inside the running child (:meth:`SessionProcess.switch_compare`, ``POST
+/api/control {"action": "compare"}``, a :class:`SwitchRigs` on its queue): it stops its LiveSession
+(closing a recording with the switch as its reason, so the log is complete) and starts another with
+the new rigs on the same robot, CMP and reference, with the main rig's controller settings and the
+payload, from where the run's time was. That takes milliseconds: a new process would import, build
+and load everything again (tens of seconds on a loaded machine). The supervisor's spec follows the
+switch (the rigs, the settings carried), so a child started again after a death runs the new rigs.
 
 The child never outlives the server: the kernel sends it SIGTERM when the supervising thread dies
 (``PR_SET_PDEATHSIG``; SIGKILL of the server included), it also checks its parent pid at every
@@ -62,7 +64,7 @@ from app.server.protocol import (
     loop_health,
 )
 from app.server.runlog import RunLimits, RunStore
-from app.server.session import EventLog, ResultLog, metrics_of
+from app.server.session import EventLog, LiveSession, ResultLog, metrics_of
 
 PUBLISH_S = 1.0 / 60.0
 HISTORY_EVERY = 6  # publications (10 Hz)
@@ -104,7 +106,8 @@ class LoopSpec:
     compare: compare mode's rigs (app.server.compare), empty for one rig;
     config: the main rig's controller settings (None: the defaults; in compare mode its switches are
         the first rig's variant, see LiveSession); payload_kg: the plant's payload per arm (left, right)
-        [kg] on every rig (None: the model's). Both carry a user's settings across a switch of compare mode.
+        [kg] on every rig (None: the model's). Both carry a user's settings across a switch of compare
+        mode into a child started again; switched: the switches of compare mode made so far.
     """
 
     cmp_path: str
@@ -117,6 +120,18 @@ class LoopSpec:
     compare: tuple[RigSpec, ...] = ()
     config: ControllerConfig | None = None
     payload_kg: tuple[float, float] | None = None
+    switched: int = 0
+
+
+@dataclass(frozen=True)
+class SwitchRigs:
+    """Tells the loop process to run other rigs (see the module docstring): the number of this switch
+    (its publications carry it from then on), compare mode's rigs (empty: one rig) and why the recording
+    in progress, if any, ends."""
+
+    number: int
+    compare: tuple[RigSpec, ...]
+    reason: str
 
 
 def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
@@ -132,7 +147,6 @@ def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
 
 def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
     from app.cmp import CMP
-    from app.server.session import LiveSession
 
     raise_priority()
     parent_pid, limits = spec.parent_pid, spec.limits
@@ -150,15 +164,14 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
         compare=spec.compare,
         config=spec.config,
     )
-    if spec.payload_kg is not None:  # before the loop thread starts: nothing else touches the rigs yet
-        for rig in session.rigs:
-            for arm, kg, now in zip(ARMS, spec.payload_kg, rig.plant.load_kg(), strict=True):
-                if kg != now:
-                    rig.plant.set_load(arm, kg)
+    if spec.payload_kg is not None:
+        set_payload(session, spec.payload_kg)
     session.start()
     sent_event = sent_result = 0
     n = 0
     reason = "stopped"
+    switched = spec.switched
+    unsent: tuple[list[Event], list[CommandResult]] = ([], [])  # a stopped session's last events and results
     try:
         while True:
             if os.getppid() != parent_pid or _terminate.is_set():
@@ -172,15 +185,26 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
                 except queue.Empty:
                     break
                 if isinstance(item, StopLoop):
-                    reason = item.reason
                     return
+                if isinstance(item, SwitchRigs):
+                    unsent = (session.events_after(sent_event), session.results.after(sent_result))
+                    session = switch_rigs(session, item, runs, limits, TickBeat(beat))
+                    switched, sent_event, sent_result, n = item.number, 0, 0, 0
+                    break  # publish the new rigs (and their history) at once
                 seq, cmd = item
                 with contextlib.suppress(InputError):  # a full queue: answered as refused
                     session.forward(seq, cmd)
             events = session.events_after(sent_event)
             results = session.results.after(sent_result)
             history = session.history() if n % HISTORY_EVERY == 0 else None
-            message = Published(session.snapshot(), session.stats.summary(), events, results, history)
+            message = Published(
+                session.snapshot(),
+                session.stats.summary(),
+                unsent[0] + events,
+                unsent[1] + results,
+                history,
+                switched,
+            )
             try:
                 out.put_nowait(message)
             except queue.Full:
@@ -188,9 +212,41 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
             else:
                 sent_event = events[-1].seq if events else sent_event
                 sent_result = results[-1].seq if results else sent_result
+                unsent = ([], [])
             n += 1
     finally:
         session.stop(reason)
+
+
+def set_payload(session: LiveSession, payload_kg: tuple[float, float]) -> None:
+    """Put the payload per arm (left, right) [kg] on every rig of a session whose loop has not started."""
+    for rig in session.rigs:
+        for arm, kg, now in zip(ARMS, payload_kg, rig.plant.load_kg(), strict=True):
+            if kg != now:
+                rig.plant.set_load(arm, kg)
+
+
+def switch_rigs(old: LiveSession, cmd: SwitchRigs, runs: RunStore, limits: RunLimits, beat: TickBeat) -> LiveSession:
+    """Stop a session (closing its recording with cmd.reason) and start one with cmd's rigs on the same
+    robot, CMP and reference, with the old main rig's controller settings and payload, from the old run
+    time. Called by the loop process's publishing thread, never by the loop."""
+    old.stop(cmd.reason)
+    new = LiveSession(
+        old.robot,
+        old.cmp,
+        runs,
+        config=old.controller.config,
+        reference=old.reference,
+        limits=limits,
+        beat=beat,
+        cmp_name=old.cmp_name,
+        run_t0_s=old.run_t_s,
+        compare=cmd.compare,
+    )
+    new.cmp_load_kg = old.cmp_load_kg  # the CMP running (a SetCmp may have changed it) was made for it
+    set_payload(new, old.plant.load_kg())
+    new.start()
+    return new
 
 
 def raise_priority() -> None:
@@ -280,9 +336,10 @@ class SessionProcess:
         self._config: ControllerConfig | None = None  # carried into the next child (switch_compare)
         self._payload_kg: tuple[float, float] | None = None
         self._commands: Any = None  # the running child's command queue
-        self._spawns = 0  # children spawned so far
+        self._switches = 0  # switches of compare mode asked for
+        self._published_switch = 0  # the switches the running child has made (its publications say)
         self._switch_lock = threading.Lock()  # one switch of compare mode at a time
-        #: a switch of compare mode under way: (the spawn that runs the new rigs, what health says meanwhile)
+        #: a switch of compare mode under way: (its number, what health says meanwhile)
         self._switch: tuple[int, str] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------
@@ -333,13 +390,14 @@ class SessionProcess:
     ) -> bool:
         """Run the loop with other rigs: compare mode's (the main one first), or one rig for ``()``.
 
-        The running child is asked to stop (closing a recording in progress, the switch as its reason)
-        and the supervisor starts the next one with these rigs, the controller settings config (the
-        main rig's), the payload per arm [kg] and the CMP file cmp_path (None: the same as before).
-        Waits until the new child published its first state (at most timeout_s [s]).
+        The running child switches (SwitchRigs: a recording in progress is stopped first, the switch
+        its reason). A child started again later runs these rigs too, with the controller settings
+        config (the main rig's), the payload per arm [kg] and the CMP file cmp_path (None: the same as
+        before), all as they were at the switch. Waits until the child published the new rigs' first
+        state (at most timeout_s [s]); health says "restarting" meanwhile.
 
         Returns:
-            Whether the new child published within timeout_s (if not, health says why).
+            Whether the new rigs were published within timeout_s (if not, health says why).
 
         Raises:
             InputError: another switch is under way. RuntimeError: no loop runs to be switched (health's
@@ -353,30 +411,25 @@ class SessionProcess:
                 alive = proc is not None and proc.is_alive() and self._supervisor is not None
                 if self._stopping.is_set() or self._failed is not None or not alive or self._restarting:
                     raise RuntimeError(self.health().reason or "the control loop is not running")
-                target = self._spawns + 1
+                self._switches += 1
+                target = self._switches
                 self.compare, self._config, self._payload_kg = tuple(compare), config, payload_kg
                 if cmp_path is not None:
                     self._cmp_path = cmp_path
-                why = f"compare mode is switched: the control loop restarts with {describe_rigs(self.compare)}"
+                why = f"compare mode is switched: the loop runs {describe_rigs(self.compare)} from the task's start"
                 self._switch = (target, why)
-                self._sender.target = None  # the old child takes no more commands
                 sim_t = self._snapshot.run_t_s if self._snapshot is not None else 0.0
                 self.events.add(sim_t, "compare", why)
                 try:
-                    commands.put(StopLoop(f"stopped: {why}"), timeout=1.0)
+                    commands.put(SwitchRigs(target, self.compare, f"stopped: {why}"), timeout=1.0)
                 except (queue.Full, OSError, ValueError):
-                    proc.kill()  # it does not read its queue: the supervisor sees it die and starts the next
+                    proc.kill()  # it does not read its queue: it is started again, with the new rigs
             deadline = time.monotonic() + timeout_s
-            while self._spawns_published < target and self._failed is None and time.monotonic() < deadline:
-                time.sleep(0.01)
-            return self._spawns_published >= target
+            while self._published_switch < target and self._failed is None and time.monotonic() < deadline:
+                time.sleep(0.005)
+            return self._published_switch >= target
         finally:
             self._switch_lock.release()
-
-    @property
-    def _spawns_published(self) -> int:
-        """The newest spawn that has published (the spawn count, once the running child published)."""
-        return self._spawns if self._published else self._spawns - 1
 
     @property
     def pid(self) -> int | None:
@@ -416,6 +469,7 @@ class SessionProcess:
                     self.compare,
                     self._config,
                     self._payload_kg,
+                    self._switches,
                 ),
                 commands,
                 out,
@@ -425,7 +479,6 @@ class SessionProcess:
             daemon=True,
         )
         proc.start()
-        self._spawns += 1
         self._commands = commands
         self._beat = TickBeat(beat)
         self._published_without_tick = self._last_seen_ticks = 0
@@ -445,9 +498,6 @@ class SessionProcess:
                 return
             self._restarting = True
             self._sender.target = None  # nothing more for the dead child's queue (submit refuses meanwhile)
-            if self._switch is not None and self._spawns < self._switch[0]:
-                self._after_switch(proc, cause)  # the old rigs' child ended for a switch: no death
-                continue
             self._after_death(proc, cause)
             if self._failed is not None:
                 return
@@ -504,8 +554,9 @@ class SessionProcess:
         self.stats.last = message.loop
         self._published = True
         self._restarting = False
-        if self._switch is not None and self._spawns >= self._switch[0]:
-            self._switch = None  # the new rigs' child is up
+        self._published_switch = message.switched
+        if self._switch is not None and message.switched >= self._switch[0]:
+            self._switch = None  # the new rigs run
         self._last_publish = time.monotonic()
         for e in message.events:
             self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
@@ -514,15 +565,6 @@ class SessionProcess:
         if message.history is not None:
             self._history = message.history
         self._ready.set()
-
-    def _after_switch(self, proc: Any, cause: str) -> None:
-        """The old child ended for a switch of compare mode; a recording it had open is complete, unless
-        it had to be killed (then it is marked interrupted, as after a death)."""
-        proc.join(timeout=5.0)
-        snap = self._snapshot
-        if proc.exitcode != 0 and snap is not None and snap.recording is not None:
-            self.runs.mark_interrupted(snap.recording, f"the control loop process was stopped to switch ({cause})")
-        log.info("the control loop process ended for a switch of compare mode (%s)", cause)
 
     def _after_death(self, proc: Any, cause: str) -> None:
         snap = self._snapshot

@@ -5,7 +5,8 @@ then they wait in its queue and the answer is 202 with ``queued: true``.
 Compare mode is switched by :func:`switch_compare`, the one path for ``POST /api/control {"action":
 "compare", "compare": "rec,biman,entire"}`` and the scene panel: the list is checked by
 app.server.compare.parse_compare_choice (400 with the reason, nothing changes), and the supervised loop
-process restarts with the new rigs (app.server.remote.SessionProcess.switch_compare). What is kept: the
+process replaces its session by one with the new rigs (app.server.remote.SessionProcess.switch_compare:
+milliseconds, no new process). What is kept: the
 CMP running, the gains, what tau_vft copies, the expected torque, tau_hold, the payload per arm, and the
 main rig's switches going back to one rig (in compare mode the main rig runs the list's first variant).
 What is not: the rigs restart at the start of the task, playing and not paused, with no drag or push
@@ -211,7 +212,7 @@ def post_control(state: State, body: ControlRequest, response: Response) -> Cont
     """pause / resume the simulation, reset it (the trajectory plays from the start), play / stop the
     trajectory, step one control tick while paused; restart recovers a control loop that failed (or
     restarts a running one), without restarting the server, and answers once it ticks again; compare
-    switches compare mode (the loop restarts with the rigs of ``compare``, blank: one rig) and answers
+    switches compare mode (the loop starts anew with the rigs of ``compare``, blank: one rig) and answers
     once the new rigs tick, with their list in ``rigs`` (400: a list that is refused, nothing changes;
     409: a switch under way, or a loop run in-process)."""
     stopped: str | None = None

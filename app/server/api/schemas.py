@@ -377,7 +377,7 @@ class ControlRequest(RequestModel):
         max_length=MAX_COMPARE_CHARS,
         description=f"with action compare only: a comma-separated list of up to {MAX_RIGS} variants "
         f"({', '.join(VARIANTS)}), one rig each, the main rig first, as serve --compare takes it; "
-        "blank: one rig (out of compare mode). The loop restarts with them, from the start of the task.",
+        "blank: one rig (out of compare mode). The loop starts them anew, from the start of the task.",
     )
 
     @model_validator(mode="after")

@@ -88,7 +88,7 @@ LABELS = {
 COMPARE_HINT = (
     "Rigs side by side, one variant each, the main rig first: a comma-separated list of "
     f"{', '.join(VARIANTS)} (e.g. rec,biman,entire; at most 8). Blank: one rig. "
-    "The loop restarts with them from the start of the task; the CMP, gains and load stay, "
+    "The loop starts them anew from the start of the task; the CMP, gains and load stay, "
     "a recording in progress is stopped first."
 )
 #: The keys: (key, what it does). The page handles them, for itself and for the scene it embeds.
@@ -480,7 +480,7 @@ class SceneGui:
             return None
         chosen = str(self.gui_compare.value) if text is None else text
         label = LABELS["compare" if chosen.strip() else "compare_off"]
-        self._show_ack(label, "switching: the control loop restarts with the new rigs (seconds)")
+        self._show_ack(label, "switching: the loop starts the new rigs")
         worker = threading.Thread(target=self._switch_compare, args=(label, chosen), name="scene-compare", daemon=True)
         worker.start()
         return worker
