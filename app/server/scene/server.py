@@ -250,8 +250,9 @@ class SceneServer:
         with self._lock:
             remove_rig_nodes(self.rig_nodes)
             self.rig_nodes = RigNodes()  # nothing half-built is left behind if the build fails
-            self.rig_nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
+            nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
             self._frame(max(len(snap.rigs), 1))
+            self.rig_nodes = nodes  # last: what the update and the readers see is complete
         log.info("the scene now shows %d rigs", max(len(snap.rigs), 1))
 
     def _set_frames_visible(self, visible: bool) -> None:
