@@ -41,7 +41,8 @@
     gainLimits: {},
     gainsPending: 0,
     translationPending: 0,
-    compareShown: null, // the compare list the field last showed (set only when the rigs change)
+    compareShown: null, // the rigs' compare list last shown (the field follows it while nobody edits it)
+    compareEdited: false, // the field was typed into (or a variant added) since the last switch
     switchingCompare: false,
     compareNote: "", // the last switch's answer ("Apply compare: done: ..." or "... refused: <reason>")
     signal: { run: null, columns: [], recording: false, keyChosen: false, generation: 0 },
@@ -655,6 +656,7 @@
         const field = $("compare-list");
         const items = field.value.split(",").map((t) => t.trim()).filter((t) => t);
         field.value = [...items, v].join(",");
+        ui.compareEdited = true;
       });
       box.appendChild(b);
     });
@@ -667,9 +669,9 @@
       ? `running ${rigs.length} rigs: ${rigs.map((r, i) => (i === 0 ? `${r.name} (main)` : r.name)).join(", ")}`
       : "one rig (list variants and apply to compare them side by side)";
     $("compare-state").textContent = ui.compareNote ? `${now} · ${ui.compareNote}` : now;
-    if (text !== ui.compareShown) { // only when the rigs change: never over what someone is typing
+    if (text !== ui.compareShown) { // only when the rigs change, and never over what someone typed
       ui.compareShown = text;
-      $("compare-list").value = text;
+      if (!ui.compareEdited) $("compare-list").value = text;
     }
   }
 
@@ -685,6 +687,8 @@
       ui.compareNote = `${name}: done: ${now}${stopped}`;
       say(ui.compareNote, "ok");
       ui.switchingCompare = false;
+      ui.compareEdited = false;
+      ui.compareShown = null; // the field shows the rigs now running
       showCompare(r.rigs);
     } catch (err) {
       ui.compareNote = `${name} refused: ${err.message}`;
@@ -700,6 +704,7 @@
       switchCompare($("compare-list").value);
     });
     $("btn-compare-off").addEventListener("click", () => switchCompare(""));
+    $("compare-list").addEventListener("input", () => { ui.compareEdited = true; });
   }
 
   async function control(action) {

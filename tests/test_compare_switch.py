@@ -20,14 +20,17 @@ from serving import CHROMIUM, UI_HANG_MS, Served, chromium, ready_server, wait_t
 
 from app.bench.server import free_port
 from app.cmp import CMP
+from app.cmp.store import cmp_filename
 from app.control import VARIANTS, Reference, reference_from_cmp
 from app.robot import Robot
 from app.server.api import create_app
 from app.server.api.schemas import StateResponse
 from app.server.app import STATIC_DIR
 from app.server.compare import MAX_RIGS, parse_compare
+from app.server.remote import SessionProcess
 from app.server.runlog import RunStore
 from app.server.scene import SceneServer
+from app.server.scene.gui import LABELS
 from app.server.scene.rigs import framing_points
 from app.server.scene.server import framing_camera, home_points
 from app.server.session import LiveSession
@@ -233,14 +236,52 @@ def test_the_scene_rebuilds_the_other_rigs_when_their_count_changes(
         scene.stop()
 
 
+def test_the_scene_panel_switches_compare_mode_and_the_scene_follows(  # type: ignore[no-untyped-def]
+    robot: Robot, short_cmp, tmp_path: Path
+) -> None:
+    """The panel's "Apply compare" takes the API's path (its refusals and its answer in "Last command"),
+    and the scene of a real supervised loop process rebuilds its rigs."""
+    path = tmp_path / cmp_filename(2.5, False)
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(tmp_path / "runs"))
+    proc.start()
+    state = ServerState(data_dir=tmp_path, runs=proc.runs, session=proc, status="running")
+    scene = SceneServer(state, "127.0.0.1", free_port())
+    try:
+        scene.start()
+        assert scene.wait_built(60.0)
+        gui = scene.gui
+
+        def clicked(text: str | None) -> str:
+            if text is not None:
+                gui.gui_compare.value = text
+            worker = gui.on_compare_clicked()
+            assert worker is not None
+            worker.join()
+            return str(gui.gui_ack.content)
+
+        refused = clicked("rec,nope")
+        assert f"{LABELS['compare']}: refused" in refused and "nope" in refused
+        assert clicked("rec,biman").endswith("done: the loop now runs 2 rigs (rec, biman)")
+        wait_until(lambda: scene.rig_nodes.built_for == ("rec", "biman"), "the scene did not show the new rigs")
+        wait_until(lambda: gui.gui_compare.value == "rec,biman", "the panel does not show the rigs running")
+        worker = gui.on_compare_clicked("")  # "One rig"
+        assert worker is not None
+        worker.join()
+        assert f"{LABELS['compare_off']}: done: the loop now runs one rig" in str(gui.gui_ack.content)
+        wait_until(lambda: scene.rig_nodes.built_for == () and not scene.rig_nodes.roots, "the rigs did not go")
+        assert proc.health().ready and proc.restart_count == 0
+    finally:
+        scene.stop()
+        proc.stop()
+
+
 # -- the page -------------------------------------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"{CHROMIUM} is missing")
 def test_the_page_switches_to_compare_mode_and_shows_its_panel(served: Served) -> None:
     pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
     from playwright.sync_api import expect
-
-    from app.server.scene.gui import LABELS
 
     with chromium() as browser:
         page = browser.new_page(viewport={"width": 1400, "height": 1200})
