@@ -416,7 +416,8 @@ class SessionProcess:
                 self.compare, self._config, self._payload_kg = tuple(compare), config, payload_kg
                 if cmp_path is not None:
                     self._cmp_path = cmp_path
-                why = f"compare mode is switched: the loop runs {describe_rigs(self.compare)} from the task's start"
+                rigs = describe_rigs(self.compare)
+                why = f"compare mode is switched: the control loop runs {rigs} from the task's start"
                 self._switch = (target, why)
                 sim_t = self._snapshot.run_t_s if self._snapshot is not None else 0.0
                 self.events.add(sim_t, "compare", why)

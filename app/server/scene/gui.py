@@ -12,7 +12,7 @@ are checked by the config dataclasses (Gains, PushProfile), and every command's 
 the API's (sent, then applied by the loop or refused with its reason, app.server.api.common), shown
 in the panel's "Last command" line. Both use the names in LABELS and list the keys in KEYS. Compare
 mode is switched through the API's own function (app.server.api.control.switch_compare), in a thread
-of its own (the loop restarts: seconds).
+of its own (it waits until the new rigs tick).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from viser import uplot
 from app.control import GAIN_LIMITS, TERM_HELP, VARIANTS, VFT_TRANSLATIONS, Gains, Switches, variant_of
 from app.errors import BimanualCmpError, InputError
 from app.robot import ARMS
+from app.server.compare import MAX_RIGS
 from app.server.protocol import (
     Command,
     ScriptedPush,
@@ -87,7 +88,7 @@ LABELS = {
 #: The compare control's hint: what to type (the variants are app.control.VARIANTS).
 COMPARE_HINT = (
     "Rigs side by side, one variant each, the main rig first: a comma-separated list of "
-    f"{', '.join(VARIANTS)} (e.g. rec,biman,entire; at most 8). Blank: one rig. "
+    f"{', '.join(VARIANTS)} (e.g. rec,biman,entire; at most {MAX_RIGS}). Blank: one rig. "
     "The loop starts them anew from the start of the task; the CMP, gains and load stay, "
     "a recording in progress is stopped first."
 )
@@ -216,6 +217,7 @@ class SceneGui:
                 self.on_translation_changed(event.target.value)
 
         with gui.add_folder("Compare mode", order=15):
+            gui.add_markdown(f"One rig per variant, the main rig first: {', '.join(VARIANTS)}.")
             self._shown_rigs = compare_text(snap)
             self.gui_compare = gui.add_text("Rigs", self._shown_rigs, hint=COMPARE_HINT)
             self.gui_compare_apply = gui.add_button(LABELS["compare"], hint=COMPARE_HINT)
