@@ -1,8 +1,9 @@
 """Switching compare mode while the demo runs: POST /api/control {"action": "compare"}, the scene's
 rebuild of the other rigs' nodes, and the page's compare control in a browser.
 
-The API tests run ``python -m app serve`` on a copy of the learned data (the switch restarts its
-supervised loop process); the scene test drives a SceneServer whose session's rigs change under it.
+The API tests run ``python -m app serve`` on a copy of the learned data (the switch replaces the session
+inside its supervised loop process); the scene tests drive a SceneServer whose session's rigs change
+under it, and its panel's "Apply compare" against a real loop process.
 """
 
 from __future__ import annotations
