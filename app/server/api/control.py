@@ -24,7 +24,7 @@ from fastapi import APIRouter, HTTPException, Request, Response
 from app.control import VARIANTS, ControllerConfig, Gains, Switches, VftTranslation, reference_from_cmp, variant_of
 from app.control.config import ExpectedTorque
 from app.errors import BimanualCmpError, InputError, ModelMismatchError
-from app.server.api.cmps import cache_of, stored_cmp
+from app.server.api.cmps import CMP_NAME_PATTERN, cache_of, stored_cmp
 from app.server.api.common import (
     CommandSession,
     Session,
@@ -191,8 +191,8 @@ def switch_compare(state: ServerState, text: str) -> CompareSwitched:
         expected_torque=cast(ExpectedTorque, snap.expected_torque),
         vft_translation=cast(VftTranslation, snap.vft_translation),
     )
-    running = state.data_dir / f"{snap.cmp}.npz" if snap.cmp else None
-    try:
+    running = state.data_dir / f"{snap.cmp}.npz" if CMP_NAME_PATTERN.fullmatch(snap.cmp) else None
+    try:  # the running CMP's file, for a loop started again later (None: the one it started with)
         published = s.switch_compare(
             specs, config, snap.load_kg, running if running is not None and running.is_file() else None, RESTART_WAIT_S
         )
