@@ -39,7 +39,7 @@ from app.server.state import ServerState
 
 RIGS = ("rec", "biman", "entire")
 #: A push of the paper's size on the left arm, long enough to be seen in several snapshots.
-PUSH = {"arm": "left", "direction": [0.0, 1.0, 0.0], "peak_n": 20.0, "start_s": 0.0, "duration_s": 1.0}
+PUSH = {"arm": "left", "direction": [0.0, 1.0, 0.0], "peak_n": 20.0, "start_s": 0.0, "duration_s": 3.0}
 
 
 def state_of(served: Served) -> dict[str, Any]:
@@ -68,14 +68,32 @@ def served(data_copy: Path, tmp_path: Path) -> Iterator[Served]:
 def test_compare_mode_is_switched_on_and_off_through_the_api(served: Served) -> None:
     before = state_of(served)
     assert before["rigs"] == []
-    # settings a user made, which the switch carries over
-    gains = served.client.post("/api/gains", json={"K_abs_pos_n_per_m": 150.0})
-    assert gains.status_code == 200, gains.text
-    assert served.client.post("/api/switches", json={"vft_translation": "displacement"}).status_code == 200
-    assert served.client.post("/api/load", json={"arm": "left", "kg": 1.5}).status_code == 200
-    run = served.client.post("/api/runs/start", json={"note": "before the switch", "decimation": 10})
-    assert run.status_code == 200, run.text
-    run_id = run.json()["run_id"]
+    # settings a user made, which the switch carries over (202: queued by a loop a loaded machine stalls)
+    for path, body in (
+        ("/api/gains", {"K_abs_pos_n_per_m": 150.0}),
+        ("/api/switches", {"vft_translation": "displacement"}),
+        ("/api/load", {"arm": "left", "kg": 1.5}),
+    ):
+        r = served.client.post(path, json=body)
+        assert r.status_code in (200, 202), (path, r.text)
+
+    def applied() -> bool:
+        s = state_of(served)
+        return s["gains"]["K_abs_pos_n_per_m"] == 150.0 and s["vft_translation"] == "displacement" and (
+            s["load_kg"]["left"] == 1.5
+        )
+
+    wait_until(applied, "the settings were not applied")
+    started: list[str] = []
+
+    def recording() -> bool:  # a 503: the loop did not acknowledge the start in time (rolled back): again
+        r = served.client.post("/api/runs/start", json={"note": "before the switch", "decimation": 10})
+        assert r.status_code in (200, 503), r.text
+        started[:] = [r.json()["run_id"]] if r.status_code == 200 else []
+        return bool(started)
+
+    wait_until(recording, "no recording started", poll_s=0.5)
+    run_id = started[0]
     wait_ticks(served.tick, 200)  # rows in the log
 
     answer, switch_on_s = switch(served, ",".join(RIGS))
