@@ -642,6 +642,7 @@
   // The compare list of the rigs in /api/state: each rig's variant (the main rig's name when its
   // switches form none), "" for one rig (as app/server/scene/gui.py compare_text).
   const compareText = (rigs) => rigs.map((r) => r.variant || r.name).join(",");
+  const rigCount = (n) => `${n} rig${n === 1 ? "" : "s"}`;
 
   function buildCompareVariants() {
     const box = $("compare-variants");
@@ -666,7 +667,7 @@
     if (ui.switchingCompare) return;
     const text = compareText(rigs);
     const now = rigs.length
-      ? `running ${rigs.length} rigs: ${rigs.map((r, i) => (i === 0 ? `${r.name} (main)` : r.name)).join(", ")}`
+      ? `running ${rigCount(rigs.length)}: ${rigs.map((r, i) => (i === 0 ? `${r.name} (main)` : r.name)).join(", ")}`
       : "one rig (list variants and apply to compare them side by side)";
     $("compare-state").textContent = ui.compareNote ? `${now} · ${ui.compareNote}` : now;
     if (text !== ui.compareShown) { // only when the rigs change, and never over what someone typed
@@ -682,7 +683,7 @@
     say(`${name}: switching…`, "");
     try {
       const r = await api("POST", "/api/control", { action: "compare", compare: text });
-      const now = r.rigs.length ? `${r.rigs.length} rigs (${r.rigs.map((x) => x.name).join(", ")})` : "one rig";
+      const now = r.rigs.length ? `${rigCount(r.rigs.length)} (${r.rigs.map((x) => x.name).join(", ")})` : "one rig";
       const stopped = r.stopped_recording ? `; recording ${r.stopped_recording} stopped (its log is complete)` : "";
       ui.compareNote = `${name}: done: ${now}${stopped}`;
       say(ui.compareNote, "ok");
