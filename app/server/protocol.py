@@ -375,7 +375,9 @@ class TickBeat:
 # -- between the loop process and the web side (app.server.remote) ---------------------------------
 @dataclass(frozen=True)
 class StopLoop:
-    """Tells the loop process to stop (closing a recording in progress)."""
+    """Tells the loop process to stop, closing a recording in progress with reason (its log's end)."""
+
+    reason: str = "stopped"
 
 
 class Published(NamedTuple):
@@ -386,6 +388,7 @@ class Published(NamedTuple):
     events: list[Event]
     results: list[CommandResult]
     history: dict[str, list[Any]] | None
+    switched: int = 0  # the switches of compare mode the process has made (app.server.remote.SwitchRigs)
 
 
 # -- health ----------------------------------------------------------------------------------------

@@ -20,6 +20,14 @@ Commands survive a restart: a command the API answered as queued (202) but the d
 applied yet is sent to the next child, in order, before anything new. Once only: a command still not
 applied when that child dies too (it may be what kills it) is dropped, with a ``command_dropped`` event.
 
+Compare mode is switched inside the running child (:meth:`SessionProcess.switch_compare`, ``POST
+/api/control {"action": "compare"}``, a :class:`SwitchRigs` on its queue): it stops its LiveSession
+(closing a recording with the switch as its reason, so the log is complete) and starts another with
+the new rigs on the same robot, CMP and reference, with the main rig's controller settings and the
+payload, from where the run's time was. That takes milliseconds: a new process would import, build
+and load everything again (tens of seconds on a loaded machine). The supervisor's spec follows the
+switch (the rigs, the settings carried), so a child started again after a death runs the new rigs.
+
 The child never outlives the server: the kernel sends it SIGTERM when the supervising thread dies
 (``PR_SET_PDEATHSIG``; SIGKILL of the server included), it also checks its parent pid at every
 publication, and it never waits on its output pipe (``cancel_join_thread``, ``put_nowait``), so a full
@@ -41,9 +49,10 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.control import ControllerConfig
 from app.errors import InputError
-from app.robot import Robot, RobotConfig
-from app.server.compare import RigSpec
+from app.robot import ARMS, Robot, RobotConfig
+from app.server.compare import RigSpec, describe_rigs
 from app.server.lineage import die_with_parent
 from app.server.pacing import SUMMARY_KEYS
 from app.server.protocol import (
@@ -59,7 +68,7 @@ from app.server.protocol import (
     loop_health,
 )
 from app.server.runlog import RunLimits, RunStore
-from app.server.session import EventLog, ResultLog, metrics_of
+from app.server.session import EventLog, LiveSession, ResultLog, metrics_of
 
 PUBLISH_S = 1.0 / 60.0
 HISTORY_EVERY = 6  # publications (10 Hz)
@@ -100,7 +109,11 @@ class LoopSpec:
     cmp_path: the CMP file; runs_folder: where recordings go; load_kg, redundant: the plant's
     RobotConfig; limits: the recording limits; parent_pid: the server process, whose death ends the loop;
     run_t0_s: where the run's monotonic time goes on from (the last one a dead child published);
-    compare: compare mode's rigs (app.server.compare), empty for one rig.
+    compare: compare mode's rigs (app.server.compare), empty for one rig;
+    config: the main rig's controller settings (None: the defaults; in compare mode its switches are
+        the first rig's variant, see LiveSession); payload_kg: the plant's payload per arm (left, right)
+        [kg] on every rig (None: the model's). Both carry a user's settings across a switch of compare
+        mode into a child started again; switched: the switches of compare mode made so far.
     """
 
     cmp_path: str
@@ -111,6 +124,20 @@ class LoopSpec:
     parent_pid: int
     run_t0_s: float = 0.0
     compare: tuple[RigSpec, ...] = ()
+    config: ControllerConfig | None = None
+    payload_kg: tuple[float, float] | None = None
+    switched: int = 0
+
+
+@dataclass(frozen=True)
+class SwitchRigs:
+    """Tells the loop process to run other rigs (see the module docstring): the number of this switch
+    (its publications carry it from then on), compare mode's rigs (empty: one rig) and why the recording
+    in progress, if any, ends."""
+
+    number: int
+    compare: tuple[RigSpec, ...]
+    reason: str
 
 
 def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
@@ -126,7 +153,6 @@ def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
 
 def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
     from app.cmp import CMP
-    from app.server.session import LiveSession
 
     raise_priority()
     parent_pid, limits = spec.parent_pid, spec.limits
@@ -142,11 +168,16 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
         cmp_name=Path(spec.cmp_path).stem,
         run_t0_s=spec.run_t0_s,
         compare=spec.compare,
+        config=spec.config,
     )
+    if spec.payload_kg is not None:
+        set_payload(session, spec.payload_kg)
     session.start()
     sent_event = sent_result = 0
     n = 0
     reason = "stopped"
+    switched = spec.switched
+    unsent: tuple[list[Event], list[CommandResult]] = ([], [])  # a stopped session's last events and results
     try:
         while True:
             if os.getppid() != parent_pid or _terminate.is_set():
@@ -161,13 +192,25 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
                     break
                 if isinstance(item, StopLoop):
                     return
+                if isinstance(item, SwitchRigs):
+                    unsent = (session.events_after(sent_event), session.results.after(sent_result))
+                    session = switch_rigs(session, item, runs, limits, TickBeat(beat))
+                    switched, sent_event, sent_result, n = item.number, 0, 0, 0
+                    break  # publish the new rigs (and their history) at once
                 seq, cmd = item
                 with contextlib.suppress(InputError):  # a full queue: answered as refused
                     session.forward(seq, cmd)
             events = session.events_after(sent_event)
             results = session.results.after(sent_result)
             history = session.history() if n % HISTORY_EVERY == 0 else None
-            message = Published(session.snapshot(), session.stats.summary(), events, results, history)
+            message = Published(
+                session.snapshot(),
+                session.stats.summary(),
+                unsent[0] + events,
+                unsent[1] + results,
+                history,
+                switched,
+            )
             try:
                 out.put_nowait(message)
             except queue.Full:
@@ -175,9 +218,41 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
             else:
                 sent_event = events[-1].seq if events else sent_event
                 sent_result = results[-1].seq if results else sent_result
+                unsent = ([], [])
             n += 1
     finally:
         session.stop(reason)
+
+
+def set_payload(session: LiveSession, payload_kg: tuple[float, float]) -> None:
+    """Put the payload per arm (left, right) [kg] on every rig of a session whose loop has not started."""
+    for rig in session.rigs:
+        for arm, kg, now in zip(ARMS, payload_kg, rig.plant.load_kg(), strict=True):
+            if kg != now:
+                rig.plant.set_load(arm, kg)
+
+
+def switch_rigs(old: LiveSession, cmd: SwitchRigs, runs: RunStore, limits: RunLimits, beat: TickBeat) -> LiveSession:
+    """Stop a session (closing its recording with cmd.reason) and start one with cmd's rigs on the same
+    robot, CMP and reference, with the old main rig's controller settings and payload, from the old run
+    time. Called by the loop process's publishing thread, never by the loop."""
+    old.stop(cmd.reason)
+    new = LiveSession(
+        old.robot,
+        old.cmp,
+        runs,
+        config=old.controller.config,
+        reference=old.reference,
+        limits=limits,
+        beat=beat,
+        cmp_name=old.cmp_name,
+        run_t0_s=old.run_t_s,
+        compare=cmd.compare,
+    )
+    new.cmp_load_kg = old.cmp_load_kg  # the CMP running (a SetCmp may have changed it) was made for it
+    set_payload(new, old.plant.load_kg())
+    new.start()
+    return new
 
 
 def raise_priority() -> None:
@@ -268,6 +343,14 @@ class SessionProcess:
         self._last_seen_ticks = 0
         self._restart_lock = threading.Lock()
         self.restart_count = 0
+        self._config: ControllerConfig | None = None  # carried into the next child (switch_compare)
+        self._payload_kg: tuple[float, float] | None = None
+        self._commands: Any = None  # the running child's command queue
+        self._switches = 0  # switches of compare mode asked for
+        self._published_switch = 0  # the switches the running child has made (its publications say)
+        self._switch_lock = threading.Lock()  # one switch of compare mode at a time
+        #: a switch of compare mode under way: (its number, what health says meanwhile)
+        self._switch: tuple[int, str] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, timeout_s: float = 120.0) -> None:
@@ -307,6 +390,58 @@ class SessionProcess:
             self._supervisor = threading.Thread(target=self._supervise, name="session-supervisor", daemon=True)
             self._supervisor.start()
 
+    def switch_compare(
+        self,
+        compare: tuple[RigSpec, ...],
+        config: ControllerConfig | None = None,
+        payload_kg: tuple[float, float] | None = None,
+        cmp_path: Path | None = None,
+        timeout_s: float = 60.0,
+    ) -> bool:
+        """Run the loop with other rigs: compare mode's (the main one first), or one rig for ``()``.
+
+        The running child switches (SwitchRigs: a recording in progress is stopped first, the switch
+        its reason). A child started again later runs these rigs too, with the controller settings
+        config (the main rig's), the payload per arm [kg] and the CMP file cmp_path (None: the same as
+        before), all as they were at the switch. Waits until the child published the new rigs' first
+        state (at most timeout_s [s]); health says "restarting" meanwhile.
+
+        Returns:
+            Whether the new rigs were published within timeout_s (if not, health says why).
+
+        Raises:
+            InputError: another switch is under way. RuntimeError: no loop runs to be switched (health's
+                reason in the message).
+        """
+        if not self._switch_lock.acquire(blocking=False):
+            raise InputError("compare mode is being switched already; try again when that is done")
+        try:
+            with self._restart_lock:
+                proc, commands = self._proc, self._commands
+                alive = proc is not None and proc.is_alive() and self._supervisor is not None
+                if self._stopping.is_set() or self._failed is not None or not alive or self._restarting:
+                    raise RuntimeError(self.health().reason or "the control loop is not running")
+                self._switches += 1
+                target = self._switches
+                self.compare, self._config, self._payload_kg = tuple(compare), config, payload_kg
+                if cmp_path is not None:
+                    self._cmp_path = cmp_path
+                rigs = describe_rigs(self.compare)
+                why = f"compare mode is switched: the control loop runs {rigs} from the task's start"
+                self._switch = (target, why)
+                sim_t = self._snapshot.run_t_s if self._snapshot is not None else 0.0
+                self.events.add(sim_t, "compare", why)
+                try:
+                    commands.put(SwitchRigs(target, self.compare, f"stopped: {why}"), timeout=1.0)
+                except (queue.Full, OSError, ValueError):
+                    proc.kill()  # it does not read its queue: it is started again, with the new rigs
+            deadline = time.monotonic() + timeout_s
+            while self._published_switch < target and self._failed is None and time.monotonic() < deadline:
+                time.sleep(0.005)
+            return self._published_switch >= target
+        finally:
+            self._switch_lock.release()
+
     @property
     def pid(self) -> int | None:
         """The child's process id (None before it started)."""
@@ -319,6 +454,8 @@ class SessionProcess:
     def health(self) -> LoopHealth:
         if self._failed is not None:
             return LoopHealth(False, "failed", self._failed, None)
+        if self._switch is not None:
+            return LoopHealth(False, "restarting", self._switch[1], None)
         alive = self._proc is not None and self._proc.is_alive()
         if self._restarting or (alive and not self._published):
             return LoopHealth(False, "restarting", "the control loop died and is being restarted", None)
@@ -341,6 +478,9 @@ class SessionProcess:
                     os.getpid(),
                     self._snapshot.run_t_s if self._snapshot is not None else 0.0,
                     self.compare,
+                    self._config,
+                    self._payload_kg,
+                    self._switches,
                 ),
                 commands,
                 out,
@@ -350,6 +490,7 @@ class SessionProcess:
             daemon=True,
         )
         proc.start()
+        self._commands = commands
         self._beat = TickBeat(beat)
         self._published_without_tick = self._last_seen_ticks = 0
         with self._send_lock:
@@ -456,6 +597,9 @@ class SessionProcess:
         self.stats.last = message.loop
         self._published = True
         self._restarting = False
+        self._published_switch = message.switched
+        if self._switch is not None and message.switched >= self._switch[0]:
+            self._switch = None  # the new rigs run
         self._last_publish = time.monotonic()
         for e in message.events:
             self.events.add(e.sim_t_s, e.kind, e.message, t_wall=e.t_wall)
