@@ -26,7 +26,13 @@ from app.server.runlog import RunStore
 from app.server.scene import SceneServer
 from app.server.scene.gui import USER_EDIT_HOLD_S
 from app.server.scene.handles import HANDLE_STIFFNESS_N_PER_M, client_name
-from app.server.scene.meshes import FORCE_ARROW_M_PER_N, HAND_LINE_RED_AT_M, force_arrow_points, hand_line_rgb
+from app.server.scene.meshes import (
+    FORCE_ARROW_M_PER_N,
+    HAND_LINE_RED_AT_M,
+    POSE_DEADBAND_M,
+    force_arrow_points,
+    hand_line_rgb,
+)
 from app.server.scene.server import framing_camera
 from app.server.session import SNAPSHOT_EVERY_TICKS, LiveSession
 from app.server.state import ServerState
@@ -243,7 +249,8 @@ def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
         snap = session.snapshot()
         b = model.body("left/link7").id
         frame = scene.nodes.body_frames["left/link7"]
-        assert came_true(lambda: np.allclose(frame.position, snap.body_pos[b], atol=1e-6))
+        # to within its deadband (a move below it is not sent to the browsers)
+        assert came_true(lambda: np.abs(frame.position - snap.body_pos[b]).max() <= POSE_DEADBAND_M)
     finally:
         scene.stop()
     assert state.viser_port is None
