@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import csv
 import io
+import itertools
 import json
 import math
 import os
@@ -50,6 +51,7 @@ from app.bench.server import CAMERA_MESSAGE, SceneClient, decode_window, free_po
 from app.cli import main as cli_main
 from app.robot import Robot
 from app.server.columns import log_columns
+from app.server.scene.meshes import POSE_DEADBAND, POSE_DEADBAND_M
 
 HANDLE_K_LABEL = "Handle k [N/m]"
 
@@ -895,41 +897,45 @@ def ctrl_c_while_recording(server: Served, columns: list[str]) -> None:
     assert f"closed the recording {run_id}" in log and "stopped" in log
 
 
-def test_a_still_scene_sends_no_poses_and_a_moving_one_does(server: Server) -> None:
+def test_the_scene_sends_a_pose_only_when_it_moved_beyond_the_deadband(server: Server) -> None:
     """The finding: with the trajectory stopped, the held arms' sub-pixel tremor still sent about 300 pose
-    messages a second to every browser, each a redraw (software WebGL: a whole core). Counted per 1000 of
-    the loop's ticks: stopped, at most a handful (a settling arm); playing, the bodies move."""
+    messages a second to every browser, each a redraw (software WebGL: a whole core). Now a node's pose is
+    sent only when it moved by more than POSE_DEADBAND_M (a quaternion component by POSE_DEADBAND) since
+    the last one sent: every two messages of one node, stopped and playing, differ by more (whatever the
+    machine's load, which changes how many come); and playing, the bodies do move."""
     wait_until_quiet(server)
     set_playing(server.client, False)
-    wait_ticks(server.tick, 1000)  # settled
+    wait_ticks(server.tick, 1000)
 
-    async def poses_per_1000_ticks(ticks: int) -> float:
+    async def pose_messages(ticks: int) -> dict[tuple[str, str], list[np.ndarray]]:
         c = SceneClient(server.port)
         await c.connect()
         await c.send_camera()
         await c.wait_for_gui("K_q [Nm/rad]")  # the scene is built and this client has its handles
         await c.receive(0.5)
-        start, count, deadline = server.tick(), 0, time.monotonic() + HANG_S
+        sent: dict[tuple[str, str], list[np.ndarray]] = {}
+        start, deadline = server.tick(), time.monotonic() + HANG_S
         while server.tick() < start + ticks and time.monotonic() < deadline:
             try:
                 data = await asyncio.wait_for(c.ws.recv(), timeout=1.0)
             except asyncio.TimeoutError:
                 continue
-            if isinstance(data, bytes):
-                count += sum(
-                    m.get("type") in ("SetPositionMessage", "SetOrientationMessage")
-                    and str(m.get("name", "")).startswith("/robot/")
-                    for m in decode_window(data)
-                )
-        elapsed = server.tick() - start
+            for m in decode_window(data) if isinstance(data, bytes) else []:
+                kind, name = str(m.get("type")), str(m.get("name", ""))
+                if kind in ("SetPositionMessage", "SetOrientationMessage") and name.startswith("/robot/"):
+                    value = m["position"] if kind == "SetPositionMessage" else m["wxyz"]
+                    sent.setdefault((name, kind), []).append(np.asarray(value, dtype=float))
         await c.close()
-        return 1000.0 * count / max(elapsed, 1)
+        return sent
 
     try:
-        still = asyncio.run(poses_per_1000_ticks(2000))
+        still = asyncio.run(pose_messages(2000))
         set_playing(server.client, True)
-        moving = asyncio.run(poses_per_1000_ticks(2000))
+        moving = asyncio.run(pose_messages(2000))
     finally:
         set_playing(server.client, True)
-    assert still <= 20.0, still  # was about 300
-    assert moving > still and moving > 20.0, (moving, still)
+    assert moving, "no body moved while the trajectory played"
+    for (name, kind), values in [*still.items(), *moving.items()]:
+        band = POSE_DEADBAND_M if kind == "SetPositionMessage" else POSE_DEADBAND
+        steps = [float(np.abs(b - a).max()) for a, b in itertools.pairwise(values)]
+        assert all(step > 0.99 * band for step in steps), (name, kind, min(steps))

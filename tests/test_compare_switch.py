@@ -32,6 +32,7 @@ from app.server.remote import SessionProcess
 from app.server.runlog import RunStore
 from app.server.scene import SceneServer
 from app.server.scene.gui import LABELS
+from app.server.scene.meshes import POSE_DEADBAND_M
 from app.server.scene.rigs import framing_points
 from app.server.scene.server import framing_camera, home_points
 from app.server.session import LiveSession
@@ -209,7 +210,14 @@ def rebuilt_for(scene: SceneServer, state: ServerState, session: LiveSession, co
     old, main_frames = scene.rig_nodes, dict(scene.nodes.body_frames)
     names = tuple(r.name for r in session.snapshot().rigs) if compare else ()
     state.session = session
-    wait_until(lambda: scene.rig_nodes.built_for == names, f"the scene did not rebuild for {compare!r}")
+    position, look_at = framing_camera(framing_points(home_points(), max(len(names), 1)))
+
+    def rebuilt() -> bool:  # the nodes and then the camera (one rig's empty nodes also stand while rebuilding)
+        camera = scene.server.initial_camera
+        framed = np.allclose(camera.position, position) and np.allclose(camera.look_at, look_at)
+        return scene.rig_nodes.built_for == names and framed
+
+    wait_until(rebuilt, f"the scene did not rebuild and reframe for {compare!r}")
     nodes = scene.rig_nodes
     assert [root.name for root in nodes.roots] == [f"/rigs/{n}" for n in names[1:]]
     assert len(nodes.labels) == len(names)  # the main rig's label and one per follower (none for one rig)
@@ -217,7 +225,6 @@ def rebuilt_for(scene: SceneServer, state: ServerState, session: LiveSession, co
     removed = [*old.roots, *old.labels, *(m for ms in old.meshes for m in ms)]
     assert all(h._impl.removed for h in removed)  # every old node went (viser's own flag)
     assert old.folder is None or old.folder._impl.removed
-    position, look_at = framing_camera(framing_points(home_points(), max(len(names), 1)))
     np.testing.assert_allclose(scene.server.initial_camera.position, position)
     np.testing.assert_allclose(scene.server.initial_camera.look_at, look_at)
     assert scene.nodes.body_frames == main_frames  # the main rig's nodes (and its handles) stay
@@ -227,7 +234,7 @@ def rebuilt_for(scene: SceneServer, state: ServerState, session: LiveSession, co
         snap = session.snapshot()
         body, frame = next(iter(nodes.frames[-1].items()))
         wait_until(
-            lambda: np.allclose(frame.position, snap.rigs[-1].body_pos[body], atol=1e-9),
+            lambda: np.abs(frame.position - snap.rigs[-1].body_pos[body]).max() <= POSE_DEADBAND_M,
             "the last rig's nodes do not follow its snapshot",
         )
     return len(nodes.roots)

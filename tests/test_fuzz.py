@@ -163,6 +163,10 @@ def stop_open_recording(base: str) -> None:
 def record_a_run(base: str) -> str:
     """A short finished recording's id (started, then stopped once the loop has written some rows)."""
     stop_open_recording(base)
+    # the stateless fuzzing may have left the simulation paused: a paused loop ticks but records no row
+    resumed = httpx.post(f"{base}/api/control", json={"action": "resume"}, timeout=CALL_TIMEOUT_S)
+    assert resumed.status_code in (200, 202, 503), resumed.text[:300]  # 202: queued; 503: stalled a moment
+    wait_until(lambda: state(base).get("paused") is False, "the simulation stayed paused")
     start = wait_for_value(
         lambda: httpx.post(f"{base}/api/runs/start", json={}, timeout=CALL_TIMEOUT_S),
         lambda r: r.status_code != 503,  # a loop stalled for a moment: the start was rolled back
@@ -170,11 +174,23 @@ def record_a_run(base: str) -> str:
     )
     assert start.status_code == 200, start.text[:300]
     run_id: str = start.json()["run_id"]
-    ticks = metrics(base)["loop"]["ticks"]
-    wait_until(lambda: metrics(base)["loop"]["ticks"] > ticks + 200, "the loop stopped ticking")
+    sim_t = float(state(base)["sim_t_s"])
+    wait_until(lambda: float(state(base)["sim_t_s"]) > sim_t + 0.2, "the simulation stopped stepping")
     r = httpx.post(f"{base}/api/runs/stop", json={"run_id": run_id}, timeout=CALL_TIMEOUT_S)
     assert r.status_code == 200, r.text[:300]
+    # finished, with rows to export (the writer finishes off the loop thread, after the stop's answer)
+    wait_until(
+        lambda: (m := httpx.get(f"{base}/api/runs/{run_id}", timeout=10.0).json()).get("stopped_utc")
+        and (m.get("rows") or 0) > 0,
+        f"the run {run_id} did not finish with rows",
+    )
     return run_id
+
+
+def state(base: str) -> dict[str, Any]:
+    """/api/state once the loop answers (see metrics); {} while it does not."""
+    r = httpx.get(f"{base}/api/state", timeout=10.0)
+    return dict(r.json()) if r.status_code == 200 else {}
 
 
 def test_the_run_operations_fuzzed_with_a_real_run_id_make_no_server_error(served: Served) -> None:
