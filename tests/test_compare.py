@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -152,6 +154,30 @@ def test_the_state_lists_every_rig_with_the_main_rig_first(session: LiveSession)
     h = session.history()
     assert [r["name"] for r in h["rigs"]] == list(VARIANTS)
     assert all(len(r["e_abs_m"]) == len(r["t_s"]) > 0 for r in h["rigs"])
+
+
+def test_a_reader_thread_never_sees_a_snapshot_without_the_rigs(session: LiveSession) -> None:
+    """The loop process publishes from another thread than the one that ticks: every snapshot it can read
+    is whole (a snapshot made in two steps, the rigs added second, showed an empty rig list now and then)."""
+    seen: list[int] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            seen.append(len(session.snapshot().rigs))
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # switch threads often, inside the tick too
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        for _ in range(20 * SNAPSHOT_EVERY_TICKS):
+            session.tick()
+    finally:
+        done.set()
+        reader.join()
+        sys.setswitchinterval(interval)
+    assert len(seen) > 100 and set(seen) == {len(VARIANTS)}, sorted(set(seen))
 
 
 def test_a_compare_recording_holds_every_rig_in_prefixed_columns(session: LiveSession) -> None:

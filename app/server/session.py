@@ -670,9 +670,10 @@ class LiveSession:
             if self.compare is not None:
                 self.compare.append_history(self.plant.t_s)
         if force or self._tick % SNAPSHOT_EVERY_TICKS == 0:
-            self._snapshot = make_snapshot(self, self._last_terms)
+            snapshot = make_snapshot(self, self._last_terms)
             if self.compare is not None:
-                self._snapshot = self._snapshot._replace(rigs=self.compare.states())
+                snapshot = snapshot._replace(rigs=self.compare.states())
+            self._snapshot = snapshot  # one assignment: the publishing thread never sees a half-made one
 
     # -- read by app.server.publishing -------------------------------------------------------------
     @property
