@@ -241,10 +241,28 @@ def ready_server(
         stop_server(proc)
 
 
+#: The frame rate every test page is held to [Hz]. Software WebGL renders a frame of the scene in
+#: about half a second of CPU, and the scene asks for frames while anything moves, so an uncapped
+#: page keeps a core busy that the server under test needs. Ten frames a second is more than the
+#: tests look at, and nothing waits on a frame except Playwright's "stable" checks, which get slower.
+TEST_FRAME_HZ = 10.0
+FRAME_CAP_SCRIPT = """(() => {
+  const request = window.requestAnimationFrame.bind(window);
+  const period = 1000 / %s;
+  let last = -Infinity;
+  window.requestAnimationFrame = (callback) => request(function wait(now) {
+    if (now - last >= period - 1) { last = now; callback(now); } else { request(wait); }
+  });
+})();"""
+
+
 @contextmanager
-def chromium() -> Iterator[Browser]:
-    """A headless Chromium for Playwright (the tests that use it skip when it is missing)."""
+def chromium(frame_hz: float | None = TEST_FRAME_HZ) -> Iterator[Browser]:
+    """A headless Chromium for Playwright (the tests that use it skip when it is missing), its pages
+    held to frame_hz frames a second (None: as many as it can render, for a measurement)."""
     from playwright.sync_api import expect, sync_playwright
+
+    cap = None if frame_hz is None else FRAME_CAP_SCRIPT % frame_hz
 
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
@@ -254,11 +272,15 @@ def chromium() -> Iterator[Browser]:
             """A context whose actions and waits time out only on a hang (UI_HANG_MS), not on a slow machine."""
             context = new_context(**kwargs)
             context.set_default_timeout(UI_HANG_MS)
+            if cap is not None:
+                context.add_init_script(cap)
             return context
 
         def hang_only_page(**kwargs: Any) -> Any:
             page = new_page(**kwargs)
             page.set_default_timeout(UI_HANG_MS)
+            if cap is not None:
+                page.add_init_script(cap)
             return page
 
         new_page = browser.new_page

@@ -234,12 +234,18 @@ def test_scripted_pushes_from_the_scene(scene_page: Page, server: Server, button
 
 
 @pytest.mark.benchmark
-def test_drag_to_force_latency(browser: Browser, server: Server) -> None:
+def test_drag_to_force_latency(server: Server) -> None:
     """Pointer down on a handle (browser event time) to the loop applying that handle's force (event time).
 
-    In a window of its own: software WebGL renders each frame on the CPU, and the page's script
-    (which sends the drag) waits for the frame in progress, so the window's size is part of the figure.
+    In a window of its own, in a browser of its own whose frame rate is not capped (the tests' is):
+    software WebGL renders each frame on the CPU, and the page's script (which sends the drag) waits
+    for the frame in progress, so the window's size is part of the figure.
     """
+    with chromium(frame_hz=None) as browser:
+        measure_drag_latency(browser, server)
+
+
+def measure_drag_latency(browser: Browser, server: Server) -> None:
     page = open_scene(browser, server, LATENCY_VIEWPORT[0], LATENCY_VIEWPORT[1])
     samples = []
     for arm in ARMS:

@@ -80,8 +80,10 @@ def test_compare_mode_is_switched_on_and_off_through_the_api(served: Served) -> 
 
     def applied() -> bool:
         s = state_of(served)
-        return s["gains"]["K_abs_pos_n_per_m"] == 150.0 and s["vft_translation"] == "displacement" and (
-            s["load_kg"]["left"] == 1.5
+        return (
+            s["gains"]["K_abs_pos_n_per_m"] == 150.0
+            and s["vft_translation"] == "displacement"
+            and (s["load_kg"]["left"] == 1.5)
         )
 
     wait_until(applied, "the settings were not applied")

@@ -180,8 +180,10 @@ def record_a_run(base: str) -> str:
     assert r.status_code == 200, r.text[:300]
     # finished, with rows to export (the writer finishes off the loop thread, after the stop's answer)
     wait_until(
-        lambda: (m := httpx.get(f"{base}/api/runs/{run_id}", timeout=10.0).json()).get("stopped_utc")
-        and (m.get("rows") or 0) > 0,
+        lambda: (
+            (m := httpx.get(f"{base}/api/runs/{run_id}", timeout=10.0).json()).get("stopped_utc")
+            and (m.get("rows") or 0) > 0
+        ),
         f"the run {run_id} did not finish with rows",
     )
     return run_id

@@ -88,9 +88,15 @@ def test_the_install_is_a_copy_not_the_checkout(installed: Path, tmp_path: Path)
     assert (Path(lines[2]) / "scene.xml").is_file()
 
 
-def test_a_plain_install_serves_the_landing_page_from_any_folder(installed: Path, tmp_path: Path) -> None:
+def test_a_plain_install_serves_the_landing_page_from_any_folder(
+    installed: Path, data_copy: Path, tmp_path: Path
+) -> None:
+    """On a copy of the session's learned data: the installed copy loads that CMP only if its own robot
+    model has the same hash (CMP.load checks it), so a loaded CMP proves the models were found. It does not
+    wait for the loop: the installed copy's numba cache is empty, and its cold compile is app.warmup's
+    test (test_warmup), not this one's."""
     port, viser_port = free_port(), free_port()
-    cmd = [str(installed), *serve_command(port, viser_port, tmp_path / "data")[1:]]
+    cmd = [str(installed), *serve_command(port, viser_port, data_copy)[1:]]
     log = tmp_path / "serve.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=out, stderr=out, env=clean_env())
@@ -108,14 +114,15 @@ def test_a_plain_install_serves_the_landing_page_from_any_folder(installed: Path
             assert page.status_code == 200 and "<html" in page.text and "/static/app.js" in page.text
             for asset in ("/static/app.js", "/static/style.css", "/static/vendor/uplot/uPlot.iife.min.js"):
                 assert client.get(asset).status_code == 200, asset
-            # the robot model is found too: the session loads it and starts learning (or runs)
+            # the robot model is found too: the stored CMP is loaded against it (learning_progress 1)
             while True:
                 health = client.get("/api/health").json()
                 assert health["status"] != "error", health["error"]
-                if health["status"] == "running" or health["learning_progress"] > 0.0:
+                if health["status"] == "running" or health["learning_progress"] == 1.0:
                     break
                 assert time.monotonic() < deadline, f"the session did not start:\n{log.read_text()}"
                 time.sleep(0.2)
+            assert "no stored CMP" not in log.read_text(), "the stored CMP was not taken (learned again)"
     finally:
         stop_server(proc)
 

@@ -16,8 +16,16 @@ from inprocess import served_app
 from serving import CHROMIUM, UI_HANG_MS, chromium
 
 HEALTH: dict[str, Any] = {
-    "ready": False, "last_tick_age_s": None, "loop_restarts": 0, "learning_progress": 1.0, "error": None,
-    "scene_url": None, "viser_port": None, "version": "0", "scene_clients": 0, "rate_hz": None,
+    "ready": False,
+    "last_tick_age_s": None,
+    "loop_restarts": 0,
+    "learning_progress": 1.0,
+    "error": None,
+    "scene_url": None,
+    "viser_port": None,
+    "version": "0",
+    "scene_clients": 0,
+    "rate_hz": None,
 }
 CASES = [
     ("learning", "absent", "the live session is not ready: learning", "learning the CMP"),
@@ -32,8 +40,10 @@ def test_the_page_shows_healths_reason_for_every_loop_state(tmp_path: Path) -> N
     with served_app(tmp_path) as served, chromium() as browser:
         page = browser.new_page()
         answer: dict[str, Any] = {}
-        page.route("**/api/health", lambda route: route.fulfill(
-            status=200, content_type="application/json", body=json.dumps(answer)))
+        page.route(
+            "**/api/health",
+            lambda route: route.fulfill(status=200, content_type="application/json", body=json.dumps(answer)),
+        )
         for status, loop, reason, shown in CASES:
             answer.clear()
             answer.update(HEALTH, status=status, loop=loop, reason=reason)
