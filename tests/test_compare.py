@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import sys
@@ -23,8 +24,19 @@ from app.robot import ARMS, Robot
 from app.server.compare import COLUMN_PREFIX_SEP, DRAG_CLIENT, parse_compare
 from app.server.figure import run_figure
 from app.server.mcap_export import mcap_bytes, mcap_channels, rig_topic
-from app.server.protocol import Pause, PlayTrajectory, Reset, ScriptedPush, SetHandle, StartRecording, StopRecording
+from app.server.protocol import (
+    Pause,
+    PlayTrajectory,
+    Reset,
+    ScriptedPush,
+    SetGains,
+    SetHandle,
+    StartRecording,
+    StopRecording,
+    TickBeat,
+)
 from app.server.publishing import SNAPSHOT_EVERY_TICKS
+from app.server.remote import SwitchRigs, switch_rigs
 from app.server.runfile import RunTable
 from app.server.runlog import RunStore
 from app.server.session import LiveSession
@@ -178,6 +190,33 @@ def test_a_reader_thread_never_sees_a_snapshot_without_the_rigs(session: LiveSes
         reader.join()
         sys.setswitchinterval(interval)
     assert len(seen) > 100 and set(seen) == {len(VARIANTS)}, sorted(set(seen))
+
+
+def test_a_switch_of_rigs_carries_the_commands_the_old_loop_had_not_applied(  # type: ignore[no-untyped-def]
+    robot: Robot, short_cmp, short_reference, tmp_path: Path
+) -> None:
+    """app.server.remote's switch: the new session continues the old one's stream of commands (its watermark,
+    and the commands still queued in the old one, applied by the new loop in order)."""
+    runs = RunStore(tmp_path / "runs")
+    old = LiveSession(robot, short_cmp[0], runs, reference=short_reference)
+    old.warm_up()
+    old.forward(1, Pause(True))
+    old.tick()
+    assert old.snapshot().commands_applied == 1
+    gains = dataclasses.replace(old.controller.config.gains, K_abs_pos_n_per_m=123.0)
+    old.forward(2, SetGains(gains))  # queued when the switch comes: the old loop never applies it
+    old.forward(3, Pause(False))
+    new = switch_rigs(old, SwitchRigs(1, parse_compare(",".join(VARIANTS)), "a test"), runs, old.limits, TickBeat())
+    try:
+        deadline = time.monotonic() + 60.0  # a hang's ceiling only: the new loop applies them at its next tick
+        while new.snapshot().commands_applied < 3:
+            assert time.monotonic() < deadline, f"applied only up to {new.snapshot().commands_applied}"
+            time.sleep(0.01)
+        snap = new.snapshot()
+        assert snap.gains.K_abs_pos_n_per_m == 123.0 and not snap.paused
+        assert [r.name for r in snap.rigs] == list(VARIANTS)
+    finally:
+        new.stop()
 
 
 def test_a_compare_recording_holds_every_rig_in_prefixed_columns(session: LiveSession) -> None:

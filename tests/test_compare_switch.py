@@ -9,6 +9,7 @@ under it, and its panel's "Apply compare" against a real loop process.
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -59,16 +60,36 @@ def switch(served: Served, compare: str) -> tuple[dict[str, Any], float]:
     return dict(r.json()), elapsed
 
 
-@pytest.fixture()
-def served(data_copy: Path, tmp_path: Path) -> Iterator[Served]:
-    """A server of this test's own, one rig at the start (its mode is switched)."""
-    with ready_server(data_copy, tmp_path / "server.log", poll_s=0.2) as s:
+@pytest.fixture(scope="module")
+def module_server(learned_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """One server for this module's API and page tests (they switch its mode; none breaks it)."""
+    tmp = tmp_path_factory.mktemp("compare-switch")
+    data = Path(shutil.copytree(learned_data, tmp / "data"))
+    with ready_server(data, tmp / "server.log", poll_s=0.2) as s:
         yield s
+
+
+@pytest.fixture()
+def served(module_server: Served) -> Served:
+    """The module's server with one rig at the start of a test (whatever mode the last test left)."""
+    if state_of(module_server)["rigs"]:
+        switch(module_server, "")
+    return module_server
+
+
+def last_event_seq(served: Served) -> int:
+    return int(served.client.get("/api/events").json()["last_seq"])
+
+
+def compare_events_after(served: Served, seq: int) -> int:
+    events = served.client.get("/api/events", params={"after": seq}).json()["events"]
+    return sum(e["kind"] == "compare" for e in events)
 
 
 def test_compare_mode_is_switched_on_and_off_through_the_api(served: Served) -> None:
     before = state_of(served)
     assert before["rigs"] == []
+    seq, restarts = last_event_seq(served), served.client.get("/api/health").json()["loop_restarts"]
     # settings a user made, which the switch carries over (202: queued by a loop a loaded machine stalls)
     for path, body in (
         ("/api/gains", {"K_abs_pos_n_per_m": 150.0}),
@@ -133,9 +154,8 @@ def test_compare_mode_is_switched_on_and_off_through_the_api(served: Served) -> 
     assert state["gains"]["K_abs_pos_n_per_m"] == 150.0 and math.isfinite(state["e_abs_m"])
     assert served.client.get("/api/history").json()["rigs"] == []
     health = served.client.get("/api/health").json()
-    assert health["ready"] and health["loop_restarts"] == 0  # a switch is no death of the loop
-    events = served.client.get("/api/events").json()["events"]
-    assert sum(e["kind"] == "compare" for e in events) == 2
+    assert health["ready"] and health["loop_restarts"] == restarts  # a switch is no death of the loop
+    assert compare_events_after(served, seq) == 2
 
 
 def test_a_bad_compare_list_is_refused_with_its_reason_and_nothing_changes(served: Served) -> None:
@@ -146,6 +166,7 @@ def test_a_bad_compare_list_is_refused_with_its_reason_and_nothing_changes(serve
         "rec,,entire": (400, "comma-separated"),
     }
     pid_before = served.client.get("/api/health").json()
+    seq = last_event_seq(served)
     for text, (status, reason) in refused.items():
         r = served.client.post("/api/control", json={"action": "compare", "compare": text})
         assert r.status_code == status and reason in r.json()["detail"], (text, r.text)
@@ -168,8 +189,7 @@ def test_a_bad_compare_list_is_refused_with_its_reason_and_nothing_changes(serve
     assert state["rigs"] == [] and state["tick"] >= tick
     health = served.client.get("/api/health").json()
     assert health["ready"] and health["loop_restarts"] == pid_before["loop_restarts"]
-    events = served.client.get("/api/events").json()["events"]
-    assert not any(e["kind"] == "compare" for e in events)
+    assert compare_events_after(served, seq) == 0
 
 
 def test_an_in_process_loop_refuses_a_switch_with_409_after_checking_the_list(  # type: ignore[no-untyped-def]

@@ -252,6 +252,7 @@ def switch_rigs(old: LiveSession, cmd: SwitchRigs, runs: RunStore, limits: RunLi
     new.cmp_load_kg = old.cmp_load_kg  # the CMP running (a SetCmp may have changed it) was made for it
     set_payload(new, old.plant.load_kg())
     new.start()
+    new.take_over_commands(old)  # what the old loop had queued but not applied runs on the new rigs
     return new
 
 

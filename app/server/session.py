@@ -236,6 +236,18 @@ class LiveSession:
             self.results.add(CommandResult(seq, False, "the command queue is full; try again", reason="busy"))
             raise InputError("the command queue is full") from None
 
+    def take_over_commands(self, old: LiveSession) -> None:
+        """Take a stopped session's place in the stream of commands: its watermark of applied ones, and
+        those it queued but never applied, in order, as if one loop ran on. Called once this session has
+        started (its warm-up would apply them and reset them away), before any newer command is forwarded."""
+        self._applied = max(self._applied, old._applied)
+        while True:
+            try:
+                seq, command = old._commands.get_nowait()
+            except queue.Empty:
+                break
+            self.forward(seq, command)
+
     def snapshot(self) -> Snapshot:
         return self._snapshot
 
