@@ -261,8 +261,22 @@ def test_random_gui_messages_over_the_websocket_break_nothing(served: Served) ->
     gains = httpx.get(f"{served.base}/api/gains", timeout=5.0).json()["gains"]
     for name, value in gains.items():
         assert GAIN_LIMITS[name].low <= value <= GAIN_LIMITS[name].high, (name, value)
+    # A scripted push the fuzz started (the panel's Push, with a random duration of up to 600 s) is
+    # replaced by one that ends at once: what must not stay is a drag's force.
+    end_push = {"arm": "left", "direction": [0.0, 0.0, 1.0], "peak_n": 0.0, "start_s": 0.0, "duration_s": 0.01}
+    assert httpx.post(f"{served.base}/api/push", json=end_push, timeout=10.0).status_code in (200, 202)
     # every drag ended and both clients left (each release reaches the loop in order): nothing stays applied
-    wait_until(lambda: metrics(served.base)["applied_n"] == [0.0, 0.0], "a force stayed applied after the fuzz")
+    seen: list[Any] = []
+
+    def released() -> bool:
+        m = metrics(served.base)
+        seen[:] = [m["applied_n"], [(e["kind"], e["message"]) for e in m["events"][-8:]]]
+        return bool(m["applied_n"] == [0.0, 0.0])
+
+    try:
+        wait_until(released, "a force stayed applied after the fuzz")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; the last forces and events: {seen}") from None
 
 
 def test_a_note_over_the_cap_is_refused_before_anything_starts(served: Served) -> None:
