@@ -24,7 +24,7 @@ import pinocchio as pin
 from numba import njit
 
 from app.errors import InputError
-from app.linalg import SIGMA_MIN, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec
+from app.linalg import SIGMA_MIN, copy_into, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec
 from app.linalg import matTvec as matTvec  # re-exported: the law imports its helpers from here
 from app.robot import ARMS, Robot
 
@@ -81,7 +81,7 @@ def absolute_position(p_1: Vec, p_2: Vec) -> Vec:
 @njit(cache=True)
 def absolute_rotation(R_1: Mat, R_2: Mat) -> Mat:
     """Eq. abs_rot: R_abs = R_1 R_k(theta_12 / 2), the half-way rotation from R_1 to R_2."""
-    return matmul(R_1, half_way_rotation(matmul(R_1.T, R_2)))
+    return matmul(R_1, half_way_rotation(relative_rotation(R_1, R_2)))
 
 
 @njit(cache=True)
@@ -93,7 +93,7 @@ def relative_position(p_1: Vec, p_2: Vec) -> Vec:
 @njit(cache=True)
 def relative_rotation(R_1: Mat, R_2: Mat) -> Mat:
     """Eq. rel_rot: R_rel^1 = R_2^1 = R_1^T R_2."""
-    return matmul(R_1.T, R_2)
+    return matmul(np.ascontiguousarray(R_1.T), R_2)
 
 
 @njit(cache=True)
@@ -139,10 +139,10 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
 def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
     """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad]."""
     e = np.empty(12)
-    e[0:3] = target.p_absd - pose.p_abs
-    e[3:6] = orientation_error(pose.R_abs, target.R_absd)
-    e[6:9] = matvec(pose.R_abs, target.p_reld_abs) - pose.p_rel
-    e[9:12] = matvec(pose.R_1, orientation_error(pose.R_rel, target.R_reld))
+    copy_into(e[0:3], target.p_absd - pose.p_abs)
+    copy_into(e[3:6], orientation_error(pose.R_abs, target.R_absd))
+    copy_into(e[6:9], matvec(pose.R_abs, target.p_reld_abs) - pose.p_rel)
+    copy_into(e[9:12], matvec(pose.R_1, orientation_error(pose.R_rel, target.R_reld)))
     return e
 
 
@@ -154,10 +154,10 @@ def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
     part is the paper's w_reld^1 rotated into the world (J_rel's rows give w_2 - w_1 in the world).
     """
     v = np.empty(12)
-    v[0:6] = target.v_absd
+    copy_into(v[0:6], target.v_absd)
     p_reld_w = pose.R_abs @ target.p_reld_abs
-    v[6:9] = pose.R_abs @ target.pd_reld_abs + cross3(target.v_absd[3:6], p_reld_w)
-    v[9:12] = pose.R_1 @ target.w_reld_1
+    copy_into(v[6:9], pose.R_abs @ target.pd_reld_abs + cross3(target.v_absd[3:6], p_reld_w))
+    copy_into(v[9:12], pose.R_1 @ target.w_reld_1)
     return v
 
 

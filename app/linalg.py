@@ -2,6 +2,7 @@
 
     matmul, matvec, matTvec   products of small matrices as loops (no BLAS call per product)
     cross3                    the cross product of 3-vectors
+    copy_into                 dst[:] = src for vectors, without numba's slice assignment (see there)
     half_way_rotation         the principal square root of a rotation (half the angle)
     damped_pinv_solve         x = J^+ b, damped least squares near a singularity (SIGMA_MIN)
 
@@ -67,6 +68,20 @@ def matTvec(A: Mat, x: Vec) -> Vec:
 def cross3(a: Vec, b: Vec) -> Vec:
     """a x b for 3-vectors."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+@njit(cache=True)
+def copy_into(dst: Vec, src: Vec) -> None:
+    """dst[:] = src for vectors of one length (dst a view into a bigger array, say), as a loop.
+
+    numba compiles an array's slice assignment with an error message that formats both shapes, and
+    that formatting is a dozen string functions compiled anew in every process (seconds on a cold
+    start); this loop compiles in a fraction of that, once, and numba caches it.
+    """
+    if dst.shape[0] != src.shape[0]:
+        raise ValueError("copy_into: the two vectors differ in length")
+    for j in range(src.shape[0]):
+        dst[j] = src[j]
 
 
 @njit(cache=True)

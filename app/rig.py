@@ -149,7 +149,8 @@ def spring_forces_n(
             forces[i, r] = stiffness_n_per_m[i] * (targets_world_m[i, r] - points[i, r])
         norm = math.sqrt(forces[i, 0] ** 2 + forces[i, 1] ** 2 + forces[i, 2] ** 2)
         if norm > handle_limit_n:
-            forces[i] *= handle_limit_n / norm
+            for r in range(3):  # element by element: no slice assignment (see app.linalg.copy_into)
+                forces[i, r] *= handle_limit_n / norm
             norm = handle_limit_n
         total[spring_arm[i]] += norm
     scale = np.ones(total.shape[0])
@@ -157,10 +158,12 @@ def spring_forces_n(
         if total[a] > arm_limit_n:
             scale[a] = arm_limit_n / total[a]
     for i in range(n):
-        forces[i] *= scale[spring_arm[i]]
+        for r in range(3):
+            forces[i, r] *= scale[spring_arm[i]]
     flange = flange_n.copy()
     for a in range(flange.shape[0]):
-        flange[a] *= scale[a]
+        for r in range(3):
+            flange[a, r] *= scale[a]
     return forces, points, flange
 
 

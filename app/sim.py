@@ -25,7 +25,7 @@ from numba import njit
 
 from app.errors import DivergenceError, InputError
 from app.kinematics import absolute_position, absolute_rotation
-from app.linalg import cross3
+from app.linalg import copy_into, cross3
 from app.robot import ARMS, MAX_LOAD_KG, Robot, check_arm
 
 #: Pushes above this magnitude are refused [N] (a person pushes a robot with tens of newtons).
@@ -118,8 +118,8 @@ def push_wrench(f: np.ndarray, point: np.ndarray, com: np.ndarray, out: np.ndarr
     """A force f [N] at a point [m] as a row of MuJoCo's xfrc_applied: out = [f; (point - com) x f], the
     moment taken about the body's centre of mass com [m] (all in the world). Compiled: it runs every
     tick of a push."""
-    out[:3] = f
-    out[3:] = cross3(point - com, f)
+    copy_into(out[:3], f)
+    copy_into(out[3:], cross3(point - com, f))
 
 
 def strided_view(array: np.ndarray, index: np.ndarray | list[int], what: str) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Compiling the live loop's tick ahead of time, in a process of its own, while ``serve`` learns its CMP.
+"""Compiling the live loop's tick ahead of time, in two processes of their own, while ``serve`` learns its CMP.
 
 On a first start (an empty numba cache) the control law compiles in the loop process when it ticks for
 the first time, after the CMP was learned: the two wait for each other although neither needs the
@@ -7,25 +7,40 @@ other. The tick's machine code depends only on the types of what it is given, no
 rest) and ticks the controller and the plant once; numba writes what it compiled to its cache, from
 which the loop process then loads it in a second. Nothing of the stand-in is used afterwards.
 
-On a machine whose cache is warm the process only loads the cached code and ends within seconds.
+numba compiles one function at a time, so :class:`TickCompiler` uses both cores: one process compiles
+the law's terms built on the damped pseudo-inverse (:func:`compile_solver_terms`, numba's LAPACK
+wrappers under them), the other the task kinematics and the law's small terms
+(:func:`compile_kinematics`, :func:`compile_small_terms`), waits for the first, and then runs
+:func:`compile_live_tick`, which finds every callee in the cache and compiles the tick's own body. Each
+numba function has its cache files of its own, and no function is compiled by both parts. The CMP's
+learning, in the server's process, uses the same kinematics and pseudo-inverse: it waits for them
+(:meth:`TickCompiler.wait_for_kinematics`) and loads them from the cache instead of compiling them a
+second time beside the two processes.
+
+On a machine whose cache is warm the processes only load the cached code and end within seconds.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+#: The stand-ins' joints per arm: the compiled code depends on the arrays' types, not on their sizes.
+STAND_IN_N_ARM = 6
 
-def compile_live_tick(redundant: bool = False) -> None:
+
+def compile_live_tick(redundant: bool = False, before_tick: Callable[[], object] = lambda: None) -> None:
     """Tick a controller and a plant once, so that everything a live tick runs is in numba's cache.
 
     The stand-in reference is build_reference's output for two samples of the home posture, so it has
     the array types of any reference (held ones included); the plant is pushed at a point off the
     flange and dragged by a spring, which compiles the push's wrench and the springs' forces too.
+    before_tick is called once the rig stands, before its tick.
     """
     from app.control import TermsTable, build_reference
     from app.kinematics import ArmKinematics
@@ -41,39 +56,174 @@ def compile_live_tick(redundant: bool = False) -> None:
     rig.plant.set_push(ARMS[0], np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 0.01]))
     body, point = tcp_handle_point(robot, ARMS[1])  # and a drag spring (its compiled forces)
     rig.forces.set_spring("warm-up", body, point, (0.0, 0.0, 1.0), HANDLE_STIFFNESS_N_PER_M)
+    before_tick()
     rig.step_into(TermsTable.zeros(1, robot.n_q), 0)
     rig.plant.absolute_pose()  # the snapshot's, called from Python
 
 
+def _stand_ins() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Two TCP Jacobians (6, n), a task Jacobian (12, 2 n), a vector (n,) and a 3-vector, of the tick's types
+    (C-ordered float64: the tick passes C-ordered copies, see laws.control_tick), with values that make no
+    matrix singular."""
+    rng = np.random.default_rng(21)
+    n = STAND_IN_N_ARM
+    J_1, J_2 = rng.standard_normal((6, n)), rng.standard_normal((6, n))
+    return J_1, J_2, rng.standard_normal((12, 2 * n)), rng.standard_normal(n), rng.standard_normal(3)
+
+
+def compile_solver_terms(on_pseudo_inverse: Callable[[], object] = lambda: None) -> None:
+    """Part one: the law's terms built on damped_pinv_solve, called as the tick calls them; on_pseudo_inverse
+    is called once damped_pinv_solve itself is in the cache (the CMP's learning waits for it)."""
+    from app.control.laws import aligned_translation, external_wrench, nullspace_posture_torque
+    from app.linalg import SIGMA_MIN
+
+    J_1, J_2, J, v, _ = _stand_ins()
+    external_wrench(J_1, v, SIGMA_MIN)
+    on_pseudo_inverse()
+    aligned_translation(J_1, J_2, v, v.copy(), SIGMA_MIN, np.zeros(6), 0.5)
+    w = np.concatenate((v, v))
+    nullspace_posture_torque(J, 1.0, 1.0, w, w, SIGMA_MIN)
+
+
+def compile_hold_term() -> None:
+    """The orientation hold tau_hold (a user of damped_pinv_solve, which it loads from the cache once the
+    solvers' part put it there: the tick's part compiles it, for balance)."""
+    from app.control.laws import orientation_hold_torque
+    from app.linalg import SIGMA_MIN
+
+    J_1, J_2, _, _, v3 = _stand_ins()
+    orientation_hold_torque(J_1, J_2, v3, v3, v3, v3, v3, SIGMA_MIN)
+
+
+def compile_kinematics() -> None:
+    """Part two, first: the task kinematics (the tick's and the CMP learning's, app.kinematics)."""
+    from app.kinematics import TaskTarget, TcpState, desired_task_velocity, task_error, task_jacobian, task_pose
+
+    J_1, J_2, _, _, v3 = _stand_ins()
+    tcp = TcpState(v3, np.eye(3), J_1)
+    pose = task_pose(tcp, tcp._replace(J=J_2))
+    task_jacobian(J_1, J_2)
+    target = TaskTarget(v3, np.eye(3), v3, np.eye(3), np.zeros(6), v3, v3)
+    task_error(pose, target)
+    desired_task_velocity(pose, target)
+
+
+def compile_small_terms() -> None:
+    """Part two, then: the law's terms that need no pseudo-inverse, called as the tick calls them."""
+    from app.control.laws import (
+        expected_load_torque,
+        filtered_acceleration,
+        joint_impedance,
+        load_lever,
+        rigid_body_torque,
+        saturate,
+        symmetric_task_torque,
+        virtual_force_translation,
+    )
+    from app.linalg import copy_into
+    from app.rig import joint_over_limit, spring_forces_n
+    from app.sim import push_wrench
+
+    J_1, J_2, J, v, v3 = _stand_ins()
+    w = np.concatenate((v, v))
+    M = J.T @ J
+    rigid_body_torque(M, w, w)
+    joint_impedance(1.0, w, w, w, w, w)
+    filtered_acceleration(np.zeros(1 + 2 * w.shape[0]), w, 0.5, 0.001)
+    symmetric_task_torque(J, np.ones(12), np.ones(12), np.ones(12), np.ones(12))
+    virtual_force_translation(J_1, J_2, np.ones(6), np.ones(6))
+    expected_load_torque(J_1, np.eye(3), np.ones(6), v3)
+    load_lever(v3, v3)
+    saturate(w, np.ones_like(w))
+    copy_into(np.empty_like(w), w)
+    # the plant's and the rig's (a drag spring on body 1, a push, the live speed check)
+    xmat = np.tile(np.eye(3).ravel(), (2, 1))
+    spring_forces_n(np.zeros((2, 3)), xmat, np.ones(1, int), np.zeros((1, 3)), np.ones((1, 3)), np.ones(1),
+                    np.zeros(1, int), np.zeros((2, 3)), 100.0, 200.0)  # fmt: skip
+    push_wrench(v3, v3, v3, np.zeros(6))
+    joint_over_limit(w, np.ones_like(w))
+
+
+def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any) -> None:
+    """One of TickCompiler's processes: ``part`` "solvers" (compile_solver_terms) or "tick" (the rest).
+
+    kinematics, solver: events set once the task kinematics, resp. the pseudo-inverse, are in the cache;
+    solver_done: set when the "solvers" part ended (also if it failed: the tick then compiles what is missing).
+    """
+    if part == "solvers":
+        try:
+            compile_solver_terms(solver.set)
+        finally:
+            solver.set()
+            solver_done.set()
+        return
+    try:
+        compile_kinematics()
+    finally:
+        kinematics.set()
+    compile_small_terms()
+
+    def hold_then_wait() -> None:  # the rig stands (its context's constructor compiled): the rest
+        compile_hold_term()
+        solver_done.wait(600.0)
+
+    solver.wait(600.0)  # the stand-in reference needs the pseudo-inverse (build_reference)
+    compile_live_tick(redundant, hold_then_wait)
+
+
 @dataclass
 class TickCompiler:
-    """A background process running :func:`compile_live_tick` (start it, then ``wait`` before the loop starts)."""
+    """Two background processes compiling the live tick (start them, then ``wait`` before the loop starts)."""
 
     redundant: bool = False
     started_wall: float = field(default_factory=time.monotonic)
-    _proc: Any = None
+    _procs: tuple[Any, ...] = ()
+    _events: tuple[Any, ...] = ()
 
     def start(self) -> TickCompiler:
         ctx = mp.get_context("spawn")  # no fork of a threaded server
-        self._proc = ctx.Process(target=compile_live_tick, args=(self.redundant,), name="compile-tick", daemon=True)
-        self._proc.start()
+        self._events = (ctx.Event(), ctx.Event(), ctx.Event())  # kinematics, solver, solver_done
+        self._procs = tuple(
+            ctx.Process(
+                target=compile_part, args=(part, self.redundant, *self._events), name=f"compile-{part}", daemon=True
+            )
+            for part in ("solvers", "tick")
+        )
+        for proc in self._procs:
+            proc.start()
         self.started_wall = time.monotonic()
         return self
 
     @property
     def running(self) -> bool:
-        return self._proc is not None and self._proc.is_alive()
+        return any(proc.is_alive() for proc in self._procs)
+
+    def wait_for_kinematics(self, timeout_s: float = 120.0) -> bool:
+        """Wait until the task kinematics and the pseudo-inverse are in numba's cache (what the CMP's learning
+        compiles otherwise), or until both processes ended; whether they are."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if all(event.is_set() for event in self._events[:2]):
+                return True
+            if not self.running:
+                return False
+            time.sleep(0.05)
+        return False
 
     def wait(self, timeout_s: float = 600.0) -> bool:
         """Wait until the compilation ended; whether it succeeded (if not, the loop compiles for itself)."""
-        if self._proc is None:
+        if not self._procs:
             return False
-        self._proc.join(timeout_s)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(5.0)
-            return False
-        return self._proc.exitcode == 0
+        deadline = time.monotonic() + timeout_s
+        for proc in self._procs:
+            proc.join(max(deadline - time.monotonic(), 0.0))
+        ok = True
+        for proc in self._procs:
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5.0)
+                ok = False
+        return ok and self._procs[-1].exitcode == 0  # the tick's part compiles what the other left
 
     def elapsed_s(self) -> float:
         return time.monotonic() - self.started_wall

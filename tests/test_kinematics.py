@@ -134,6 +134,17 @@ def test_the_compiled_small_products_equal_numpys(rng: np.random.Generator) -> N
         np.testing.assert_allclose(matmul(A.T, A), A.T @ A, rtol=1e-13, atol=1e-13)  # a transposed view
 
 
+def test_copy_into_writes_a_row_of_a_table_and_refuses_another_length(rng: np.random.Generator) -> None:
+    from app.linalg import copy_into
+
+    table, x = np.zeros((3, 4)), rng.normal(size=4)
+    copy_into(table[1], x)
+    np.testing.assert_array_equal(table, np.vstack((np.zeros(4), x, np.zeros(4))))
+    with pytest.raises(ValueError, match="differ in length"):
+        copy_into(table[2], x[:3])
+    assert not table[2].any()
+
+
 def test_the_half_way_rotation_is_pinocchios_exp_of_half_the_log(rng: np.random.Generator) -> None:
     from app.kinematics import absolute_rotation
     from app.linalg import half_way_rotation

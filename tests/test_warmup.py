@@ -80,3 +80,47 @@ def test_a_session_after_the_warm_up_compiles_none_of_the_law(data_copy: Path) -
     assert added == [], f"a session needed versions app.warmup did not build: {added}"
     compiled = session_adds(data_copy, "fresh")  # on the cache the warm-up just filled
     assert compiled == [], f"compiled again in a new process (not cached): {compiled}"
+
+
+
+#: Runs the live tick with control_tick replaced by an uncached copy of it (so that numba types its body
+#: and asks every callee for its version), then app.warmup's parts (what TickCompiler's two processes
+#: compile before the tick). Prints every version of our functions the parts then asked for that the
+#: tick had not: [module, name, types] each.
+PARTS_SCRIPT = """
+import json
+from numba import njit
+from numba.core import dispatcher
+import app.control.controller as controller
+from app import warmup
+
+controller.control_tick = njit(controller.control_tick.py_func)
+warmup.compile_live_tick()
+new = []
+compile_for_args = dispatcher.Dispatcher._compile_for_args
+
+def noted(self, *args, **kws):  # a call from Python of a version this process does not have yet
+    if (self.py_func.__module__ or "").startswith("app."):
+        types = tuple(self.typeof_pyval(a) for a in args)
+        new.append([self.py_func.__module__, self.py_func.__qualname__, str(types)])
+    return compile_for_args(self, *args, **kws)
+
+dispatcher.Dispatcher._compile_for_args = noted
+warmup.compile_solver_terms()
+warmup.compile_kinematics()
+warmup.compile_small_terms()
+warmup.compile_hold_term()
+print(json.dumps(new))
+"""
+
+
+@pytest.mark.slow
+def test_the_warm_up_parts_build_only_versions_the_tick_uses() -> None:
+    """Each stand-in call of TickCompiler's parts has the types the live tick calls that function with:
+    else a part compiles a version nobody uses, and the tick's part the real one after its wait."""
+    out = subprocess.run(
+        [sys.executable, "-c", PARTS_SCRIPT], cwd=REPO, check=True, timeout=HANG_S, capture_output=True, text=True
+    )
+    new = json.loads(out.stdout.strip().splitlines()[-1])
+    learning = ["app.kinematics", "desired_task_velocity"]  # the CMP learning's (solve_ik_trajectory), not the tick's
+    assert [v[:2] for v in new] == [learning], f"the parts built versions the tick does not use: {new}"

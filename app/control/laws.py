@@ -27,7 +27,7 @@ quantity: RNEA is linear in the acceleration, so ``M qdd + nle`` is pinocchio's 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit, types
@@ -37,6 +37,7 @@ from app.control.config import VFT_TRANSLATIONS
 from app.kinematics import (
     TaskTarget,
     TcpState,
+    copy_into,
     cross3,
     damped_pinv_solve,
     matTvec,
@@ -196,7 +197,7 @@ def symmetric_task_torque(
 @njit(cache=True)
 def external_wrench(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) -> np.ndarray:
     """Eq. virtual_work_inverse: f_e = (J_i^+)^T dtau_i, the wrench [N, Nm] at arm i's TCP, world frame."""
-    return damped_pinv_solve(J_i.T, dtau_i, sigma_min)
+    return damped_pinv_solve(np.ascontiguousarray(J_i.T), dtau_i, sigma_min)
 
 
 @njit(cache=True)
@@ -235,7 +236,7 @@ def tcp_force_estimate(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) ->
     error of the expected torque turns into a moment, and near a singularity into a large force too;
     a push on the TCP carries no moment, and three unknowns from six torques are far better posed.
     """
-    return damped_pinv_solve(np.ascontiguousarray(J_i[:3]).T, dtau_i, sigma_min)
+    return damped_pinv_solve(np.ascontiguousarray(J_i[:3].T), dtau_i, sigma_min)
 
 
 @njit(cache=True)
@@ -263,7 +264,7 @@ def level_torque(J_i: np.ndarray, m: np.ndarray, sigma_min: float) -> np.ndarray
     """
     tau = matTvec(np.ascontiguousarray(J_i[3:]), m)
     J_p = np.ascontiguousarray(J_i[:3])
-    tau = tau - matTvec(J_p, damped_pinv_solve(J_p.T, tau, sigma_min))
+    tau = tau - matTvec(J_p, damped_pinv_solve(np.ascontiguousarray(J_p.T), tau, sigma_min))
     norm = np.linalg.norm(tau)
     return tau * (HOLD_TAU_MAX_NM / norm) if norm > HOLD_TAU_MAX_NM else tau
 
@@ -358,7 +359,7 @@ def nullspace_posture_torque(
 ) -> np.ndarray:
     """Eq. torque_ctrler2's second term: (I - (J^+)^T J^T) K_s1 K_q (q_demo - q) [Nm], J (12, n_q)."""
     tau0 = K_s1 * K_q * (q_demo - q)
-    return tau0 - matTvec(J, damped_pinv_solve(J.T, tau0, sigma_min))
+    return tau0 - matTvec(J, damped_pinv_solve(np.ascontiguousarray(J.T), tau0, sigma_min))
 
 
 @njit(cache=True)
@@ -380,8 +381,8 @@ def expected_load_torque(
     """
     F = np.ascontiguousarray(wrench_d[:3])
     w = np.empty(6)
-    w[:3] = F
-    w[3:] = cross3(matvec(R_actual, r_flange), F)
+    copy_into(w[:3], F)
+    copy_into(w[3:], cross3(matvec(R_actual, r_flange), F))
     return matTvec(J_actual, w)
 
 
@@ -435,19 +436,26 @@ class TickContext(structref.StructRefProxy):
     aligned_translation), rigid (RigidBodyViews), out (the TermsTable the tick writes into).
     """
 
-    def __new__(
-        cls,
-        ref: tuple[object, ...],
-        par: LawParams,
-        accel_state: np.ndarray,
-        force_state: np.ndarray,
-        rigid: RigidBodyViews,
-        out: TermsTable,
-    ) -> TickContext:
-        return structref.StructRefProxy.__new__(cls, ref, par, accel_state, force_state, rigid, out)  # type: ignore[no-any-return]
+    def __new__(cls, *fields: Any) -> TickContext:
+        """TickContext(ref, par, accel_state, force_state, rigid, out), built by new_tick_context: structref's
+        own constructor would be compiled anew in every process (it is not cached)."""
+        return new_tick_context(*fields)  # type: ignore[no-any-return]
 
 
 structref.define_proxy(TickContext, TickContextType, ["ref", "par", "accel_state", "force_state", "rigid", "out"])
+
+
+@njit(cache=True)
+def new_tick_context(
+    ref: tuple[object, ...],
+    par: LawParams,
+    accel_state: np.ndarray,
+    force_state: np.ndarray,
+    rigid: RigidBodyViews,
+    out: TermsTable,
+) -> TickContext:
+    """TickContext(...) compiled once and kept in numba's cache (TickContext.__new__ calls it)."""
+    return TickContext(ref, par, accel_state, force_state, rigid, out)
 
 
 @njit(cache=True)
@@ -476,11 +484,11 @@ def control_tick(
     """
     ref, par, accel_state, out = ctx.ref, ctx.par, ctx.accel_state, ctx.out  # type: ignore[attr-defined]
     rigid = ctx.rigid  # type: ignore[attr-defined]
-    M, nle = rigid.M, rigid.nle
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
-    # C-ordered copies (a few dozen numbers): the functions below then compile for the one layout the
+    # C-ordered copies (a few hundred numbers): the functions below then compile for the one layout the
     # Python callers give them too, instead of once more for pinocchio's F-ordered arrays and their views
+    M, nle = np.ascontiguousarray(rigid.M), rigid.nle
     J_1, J_2 = np.ascontiguousarray(J_1_full[:, :n]), np.ascontiguousarray(J_2_full[:, n:])
     tcp_1 = TcpState(rigid.p_1, np.ascontiguousarray(rigid.R_1), J_1)
     tcp_2 = TcpState(rigid.p_2, np.ascontiguousarray(rigid.R_2), J_2)
@@ -507,8 +515,12 @@ def control_tick(
     # measured motion (acceleration from filtered differences of qd), plus the load
     tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
     if par.expected_posture:
-        tau_expected[:n] += expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0])
-        tau_expected[n:] += expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1])
+        tau_expected += np.concatenate(
+            (
+                expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]),
+                expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]),
+            )
+        )
     else:
         tau_expected += ref.tau_rec[k]
     dtau = tau_expected - tau_measured
@@ -554,19 +566,20 @@ def control_tick(
 
     tau_ff = tau_rec + tau_biman + tau_vft + tau_hold
     tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, par.tau_max)
-    out.tau_u[row] = tau_u
-    out.tau_impedance[row] = tau_imp
-    out.f_dyn[row] = f_dyn
-    out.tau_rec[row] = tau_rec
-    out.tau_biman[row] = tau_biman
-    out.tau_vft[row] = tau_vft
-    out.tau_hold[row] = tau_hold
-    out.tau_ff[row] = tau_ff
-    out.tau_expected[row] = tau_expected
-    out.dtau[row] = dtau
-    out.wrench_est[row, 0] = f_1
-    out.wrench_est[row, 1] = f_2
-    out.e_task[row] = e
-    out.q_d[row] = q_d
+    # (copy_into, not slice assignments: see there)
+    copy_into(out.tau_u[row], tau_u)
+    copy_into(out.tau_impedance[row], tau_imp)
+    copy_into(out.f_dyn[row], f_dyn)
+    copy_into(out.tau_rec[row], tau_rec)
+    copy_into(out.tau_biman[row], tau_biman)
+    copy_into(out.tau_vft[row], tau_vft)
+    copy_into(out.tau_hold[row], tau_hold)
+    copy_into(out.tau_ff[row], tau_ff)
+    copy_into(out.tau_expected[row], tau_expected)
+    copy_into(out.dtau[row], dtau)
+    copy_into(out.wrench_est[row, 0], f_1)
+    copy_into(out.wrench_est[row, 1], f_2)
+    copy_into(out.e_task[row], e)
+    copy_into(out.q_d[row], q_d)
     out.saturated[row] = saturated
     return saturated

@@ -138,13 +138,18 @@ def run_session(
         bar[0].update(int(100 * state.learning_progress) - bar[0].n)  # update() honours mininterval
 
     state.status = "learning"
-    # the tick compiles (or loads from numba's cache) in a process of its own meanwhile (app.warmup)
+    # the tick compiles (or loads from numba's cache) in two processes of their own meanwhile (app.warmup)
     compiler = TickCompiler(redundant).start()
     state.doing = "learning the CMP and compiling the control law"
-    print("compiling the control law in the background (seconds; numba caches it for the next start)", flush=True)
+    print("compiling the control law in the background (two processes; numba caches it for the next start)", flush=True)
     try:
         if not (folder / cmp_filename(load_kg, redundant)).exists():
+            # the learning's inverse kinematics runs compiled code the compiler builds first: it waits for
+            # that and loads it from numba's cache, instead of compiling it a third time beside the two
+            state.doing = "waiting for the compiled kinematics, then learning the CMP"
             print("no stored CMP for this load: generalizing or learning it (a few seconds)...", flush=True)
+            compiler.wait_for_kinematics()
+            state.doing = "learning the CMP and compiling the control law"
         robot, chosen = cmp_for_load(load_kg, redundant, folder, progress)
         cmp = chosen.cmp
         if chosen.path is None:
