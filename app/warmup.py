@@ -9,13 +9,13 @@ which the loop process then loads it in a second. Nothing of the stand-in is use
 
 numba compiles one function at a time, so :class:`TickCompiler` uses both cores: one process compiles
 the law's terms built on the damped pseudo-inverse (:func:`compile_solver_terms`, numba's LAPACK
-wrappers under them), the other the task kinematics and the law's small terms
-(:func:`compile_kinematics`, :func:`compile_small_terms`), waits for the first, and then runs
-:func:`compile_live_tick`, which finds every callee in the cache and compiles the tick's own body. Each
-numba function has its cache files of its own, and no function is compiled by both parts. The CMP's
-learning, in the server's process, uses the same kinematics and pseudo-inverse: it waits for them
-(:meth:`TickCompiler.wait_for_kinematics`) and loads them from the cache instead of compiling them a
-second time beside the two processes.
+wrappers under them) and the plant's (:func:`compile_plant_terms`), the other the task kinematics, the
+law's small terms and the orientation hold (:func:`compile_kinematics`, :func:`compile_small_terms`,
+:func:`compile_hold_term`), waits for the first, and then runs :func:`compile_live_tick`, which finds
+every callee in the cache and compiles the tick's own body. Each numba function has cache files of its
+own, and no function is compiled by both parts. The CMP's learning, in the server's process, uses the
+same kinematics and pseudo-inverse: it waits for them (:meth:`TickCompiler.wait_for_kinematics`) and
+loads them from the cache instead of compiling them a third time beside the two processes.
 
 On a machine whose cache is warm the processes only load the cached code and end within seconds.
 """
@@ -121,8 +121,6 @@ def compile_small_terms() -> None:
         virtual_force_translation,
     )
     from app.linalg import copy_into
-    from app.rig import joint_over_limit, spring_forces_n
-    from app.sim import push_wrench
 
     J_1, J_2, J, v, v3 = _stand_ins()
     w = np.concatenate((v, v))
@@ -136,12 +134,19 @@ def compile_small_terms() -> None:
     load_lever(v3, v3)
     saturate(w, np.ones_like(w))
     copy_into(np.empty_like(w), w)
-    # the plant's and the rig's (a drag spring on body 1, a push, the live speed check)
+
+
+def compile_plant_terms() -> None:
+    """The plant's and the rig's compiled functions: a drag spring on body 1, a push, the live speed check."""
+    from app.rig import joint_over_limit, spring_forces_n
+    from app.sim import push_wrench
+
+    _, _, _, v, v3 = _stand_ins()
     xmat = np.tile(np.eye(3).ravel(), (2, 1))
     spring_forces_n(np.zeros((2, 3)), xmat, np.ones(1, int), np.zeros((1, 3)), np.ones((1, 3)), np.ones(1),
                     np.zeros(1, int), np.zeros((2, 3)), 100.0, 200.0)  # fmt: skip
     push_wrench(v3, v3, v3, np.zeros(6))
-    joint_over_limit(w, np.ones_like(w))
+    joint_over_limit(v, np.ones_like(v))
 
 
 def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any) -> None:
@@ -153,6 +158,7 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
     if part == "solvers":
         try:
             compile_solver_terms(solver.set)
+            compile_plant_terms()  # for balance: the other part has more to do before the tick
         finally:
             solver.set()
             solver_done.set()

@@ -109,6 +109,7 @@ dispatcher.Dispatcher._compile_for_args = noted
 warmup.compile_solver_terms()
 warmup.compile_kinematics()
 warmup.compile_small_terms()
+warmup.compile_plant_terms()
 warmup.compile_hold_term()
 print(json.dumps(new))
 """
