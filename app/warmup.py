@@ -231,5 +231,13 @@ class TickCompiler:
                 ok = False
         return ok and self._procs[-1].exitcode == 0  # the tick's part compiles what the other left
 
+    def stop(self) -> None:
+        """End both processes (a server that does not start); what they put in numba's cache stays valid."""
+        for proc in self._procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in self._procs:
+            proc.join(5.0)
+
     def elapsed_s(self) -> float:
         return time.monotonic() - self.started_wall

@@ -35,6 +35,7 @@ from app.server.security import (
     is_loopback,
     timed_protocol,
 )
+from app.warmup import TickCompiler
 
 if TYPE_CHECKING:
     from app.server.compare import RigSpec
@@ -115,11 +116,13 @@ def run_session(
     redundant: bool = False,
     load_kg: float = DEFAULT_LOAD_KG,
     compare: tuple[RigSpec, ...] = (),
+    compiler: TickCompiler | None = None,
 ) -> None:
     """Load or learn the CMP, then start the live session and publish it in state (background thread).
 
     A load with no CMP of its own but a learned family around it (``learn --loads``) runs the CMP the
     GPR predicts (app.family), stored beside the learned ones as ``*_gpr.npz`` for the session process.
+    compiler: the tick's compilation (app.warmup), if already started; else it starts here.
     """
     from tqdm import tqdm
 
@@ -127,7 +130,6 @@ def run_session(
     from app.family import cmp_for_load, describe_generalized
     from app.server.remote import SessionProcess
     from app.server.session import LiveSession, SessionAPI
-    from app.warmup import TickCompiler
 
     bar: list[Any] = []
 
@@ -139,9 +141,8 @@ def run_session(
 
     state.status = "learning"
     # the tick compiles (or loads from numba's cache) in two processes of their own meanwhile (app.warmup)
-    compiler = TickCompiler(redundant).start()
+    compiler = compiler or start_compiler(redundant)
     state.doing = "learning the CMP and compiling the control law"
-    print("compiling the control law in the background (two processes; numba caches it for the next start)", flush=True)
     try:
         if not (folder / cmp_filename(load_kg, redundant)).exists():
             # the learning's inverse kinematics runs compiled code the compiler builds first: it waits for
@@ -226,6 +227,12 @@ class ServeOptions:
     compare: tuple[RigSpec, ...] = ()
 
 
+def start_compiler(redundant: bool) -> TickCompiler:
+    """Start compiling the live tick in the background (app.warmup), and say so."""
+    print("compiling the control law in the background (two processes; numba caches it for the next start)", flush=True)
+    return TickCompiler(redundant).start()
+
+
 def resolve_token(host: str, given: str | None) -> str | None:
     """The token of a server: --token, else $BIMANUAL_CMP_TOKEN, else a new one beyond loopback."""
     token = given or os.environ.get(TOKEN_ENV) or None
@@ -253,6 +260,8 @@ def serve(options: ServeOptions) -> int:
             file=sys.stderr,
         )
         return 2
+    # first, so that it runs while the web side imports and starts (stopped below if the server cannot start)
+    compiler = start_compiler(options.redundant)
 
     import uvicorn
 
@@ -267,10 +276,12 @@ def serve(options: ServeOptions) -> int:
     )
     lock, stopping, scene_up = threading.Lock(), threading.Event(), threading.Event()
 
-    def learn_then_run() -> None:  # nothing is learned or compiled for a server that refuses to start
+    def learn_then_run() -> None:  # nothing is learned, and the compiling stops, for a server that refuses to start
         scene_up.wait()
         if not stopping.is_set():
-            run_session(state, folder, lock, stopping, False, options.redundant, options.load_kg, options.compare)
+            run_session(
+                state, folder, lock, stopping, False, options.redundant, options.load_kg, options.compare, compiler
+            )
 
     # the learning thread starts the loop process; both keep this thread's priority ...
     worker = threading.Thread(target=learn_then_run, name="learn", daemon=True)
@@ -291,6 +302,7 @@ def serve(options: ServeOptions) -> int:
     finally:  # the learning thread goes on only for a server that is starting
         if not started:
             stopping.set()
+            compiler.stop()
         scene_up.set()
 
     shown = f"http://{url_host(host)}:{port}"
