@@ -223,13 +223,9 @@ class TickCompiler:
         deadline = time.monotonic() + timeout_s
         for proc in self._procs:
             proc.join(max(deadline - time.monotonic(), 0.0))
-        ok = True
-        for proc in self._procs:
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(5.0)
-                ok = False
-        return ok and self._procs[-1].exitcode == 0  # the tick's part compiles what the other left
+        ended = not self.running
+        self.stop()  # any still compiling after timeout_s
+        return ended and self._procs[-1].exitcode == 0  # the tick's part compiles what the other left
 
     def stop(self) -> None:
         """End both processes (a server that does not start); what they put in numba's cache stays valid."""

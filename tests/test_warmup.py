@@ -82,7 +82,6 @@ def test_a_session_after_the_warm_up_compiles_none_of_the_law(data_copy: Path) -
     assert compiled == [], f"compiled again in a new process (not cached): {compiled}"
 
 
-
 #: Runs the live tick with control_tick replaced by an uncached copy of it (so that numba types its body
 #: and asks every callee for its version), then app.warmup's parts (what TickCompiler's two processes
 #: compile before the tick). Prints every version of our functions the parts then asked for that the
