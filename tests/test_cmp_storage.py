@@ -270,3 +270,21 @@ def test_overwrite_with_new_cmp(cmp: CMP, tmp_path: Path) -> None:
     cmp.save(path)
     _make_cmp(load_kg=2.5).save(path)
     assert CMP.load(path).load_kg == 2.5
+
+
+def test_processes_checking_one_data_folder_at_once_never_see_each_others_probe(tmp_path: Path) -> None:
+    """A sweep's workers all check the data folder as they start; one's check must not fail another's."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from app.cmp.store import writable_folder
+
+    folder = tmp_path / "shared"
+
+    def check(_: int) -> Path:
+        for _ in range(200):
+            writable_folder(folder, "data folder")
+        return folder
+
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        assert all(p == folder for p in pool.map(check, range(8)))
+    assert [p.name for p in folder.iterdir()] == []  # every probe was removed

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import tempfile
 from pathlib import Path
 
 from app.cmp.primitive import CMP
@@ -40,9 +41,10 @@ def writable_folder(path: Path, what: str = "folder") -> Path:
     """
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
+        # A probe of its own (a unique name): processes that check one folder at once must not
+        # remove each other's probe.
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-test-"):
+            pass
     except OSError as exc:
         raise StorageError(f"{what} {path.name or path} is not writable: {exc.strerror or exc}") from exc
     return path
