@@ -184,6 +184,7 @@ class ForceInputs:
         self.spring_points: dict[tuple[str, str], np.ndarray] = {}
         self._on = False
         self._scripted_on = False
+        self._general = False  # whether the last tick set drag forces (the general case of apply)
         self._flange_on = [False] * len(ARMS)  # per arm: whether the last general tick set a flange force
         self._packed_ids: tuple[int, ...] | None = None  # the springs _packed was packed from (their ids)
         self._packed: PackedSprings | None = None
@@ -244,12 +245,19 @@ class ForceInputs:
             if self._on:  # the last force was just released
                 plant.clear_pushes()
                 self._on = False
+                self._general = False
                 self._flange_on = [False] * len(ARMS)
             return
         self._on = True
         if not (self.constant or self.springs):  # a scripted push alone (every tick of an offline push)
+            if self._general:  # the last drag just ended while the push goes on: remove the drags' forces
+                plant.clear_pushes()
+                self._general = False
+                self._flange_on = [False] * len(ARMS)
+                self._scripted_on = True  # and set the push again at once
             self._apply_scripted(plant, t_s)
             return
+        self._general = True
         flange = np.zeros((len(ARMS), 3))
         for (_, arm), f in self.constant.items():
             flange[ARMS.index(arm)] += f
@@ -452,9 +460,7 @@ class Rig:
         if self._live and (self.safety_stop or self._ramp < 1.0):
             tau_safe = safety_torque(self.robot, self._pin_data, meas.q, meas.qd, table.tau_rec[row])
             tau_u = tau_safe if self.safety_stop else self._ramp * tau_u + (1.0 - self._ramp) * tau_safe
-        forces = self.forces
-        if forces.scripted is not None or forces.constant or forces.springs or forces.on:
-            forces.apply(self.plant, meas.t_s)
+        self.apply_forces()
         self.meas = meas = self.plant.step(tau_u)
         self._ticks += 1
         if clock.playing:  # the clock advances; a looping task starts again at its end
@@ -465,6 +471,13 @@ class Rig:
         elif fastest_joint_speed(meas.qd) > self._divergence_speed:
             raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
         return meas
+
+    def apply_forces(self) -> None:
+        """Set the forces of the coming step in the plant, from the current pose (every tick, and while
+        paused after each command, so what the plant reports as applied is what acts when it steps)."""
+        forces = self.forces
+        if forces.scripted is not None or forces.constant or forces.springs or forces.on:
+            forces.apply(self.plant, self.meas.t_s)
 
     def _judge_live(self, meas: Measurement) -> None:
         """The live safety stop with its hysteresis (see SafetyPolicy.LIVE)."""

@@ -256,6 +256,24 @@ FRAME_CAP_SCRIPT = """(() => {
 })();"""
 
 
+#: How long a screenshot (a picture to look at, which no test asserts on) may take [ms]. Chromium
+#: rendering the scene in software on a loaded machine has taken longer than UI_HANG_MS for one.
+SCREENSHOT_MS = 60_000
+
+
+def save_screenshot(target: Any, path: Path, **kwargs: Any) -> bool:
+    """Save a page's or a locator's screenshot to look at; a slow one is skipped (False), with a note."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        target.screenshot(path=str(path), timeout=SCREENSHOT_MS, **kwargs)
+    except PlaywrightTimeout:
+        print(f"screenshot {path.name} skipped: Chromium did not render it within {SCREENSHOT_MS / 1000:.0f} s")
+        return False
+    print(f"screenshot: {path}")
+    return True
+
+
 @contextmanager
 def chromium(frame_hz: float | None = TEST_FRAME_HZ) -> Iterator[Browser]:
     """A headless Chromium for Playwright (the tests that use it skip when it is missing), its pages

@@ -12,7 +12,17 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, chromium, ready_server, set_playing, wait_ticks
+from serving import (
+    CHROMIUM,
+    HANG_S,
+    REPO,
+    UI_HANG_MS,
+    chromium,
+    ready_server,
+    save_screenshot,
+    set_playing,
+    wait_ticks,
+)
 from test_browser_demo import Server, drag_handle
 
 from app.server.scene.rigs import framing_points
@@ -68,7 +78,7 @@ def test_a_drag_on_the_main_rig_is_the_same_force_on_every_rig(browser: Browser,
     page.wait_for_timeout(SCENE_SETTLE_MS)
     out = REPO / "out"
     out.mkdir(exist_ok=True)
-    page.screenshot(path=str(out / "compare_scene.png"), timeout=UI_HANG_MS)
+    save_screenshot(page, out / "compare_scene.png")
     camera = framing_camera(framing_points(home_points(), len(VARIANTS)))
     seen: list[np.ndarray] = []  # per snapshot with the drag's force: every rig's force on the right arm
 
@@ -114,7 +124,7 @@ def test_the_page_shows_every_rig_and_the_live_table(browser: Browser, server: S
     )
     assert card_top >= live_bottom, "the compare card overlaps the live plots"  # a row of its own
     wait_ticks(lambda: int(server.state()["tick"]), 2000)  # two seconds of the loop's plot rows more
-    page.locator("#compare").screenshot(path=str(REPO / "out" / "compare_page.png"), timeout=UI_HANG_MS)
+    save_screenshot(page.locator("#compare"), REPO / "out" / "compare_page.png")
     metrics = server.get("/api/metrics")
     assert [r["name"] for r in metrics["rigs"]] == list(VARIANTS)
     assert metrics["rigs"][0]["last_push"]["pushes"] >= 1

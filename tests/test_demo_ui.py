@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, UI_HANG_MS, chromium, ready_server, wait_until
+from serving import CHROMIUM, HANG_S, UI_HANG_MS, chromium, ready_server, save_screenshot, wait_until
 
 from app.control import VARIANTS
 from app.robot import RobotConfig, load_scene_spec
@@ -209,12 +209,10 @@ def open_page(browser: Browser, server: Server, viewport: dict[str, int], scene:
 def shot(page: Page, server: Server, name: str, full: bool = True) -> Path:
     """Save a screenshot to look at (also into $DEMO_UI_SHOTS, which outlives pytest's temporary folders)."""
     path = server.shots / f"{name}.png"
-    page.screenshot(path=str(path), full_page=full)
     keep = os.environ.get("DEMO_UI_SHOTS")
-    if keep:
+    if save_screenshot(page, path, full_page=full) and keep:
         Path(keep).mkdir(parents=True, exist_ok=True)
         shutil.copy(path, Path(keep) / path.name)
-    print(f"screenshot: {path}")
     return path
 
 

@@ -117,3 +117,41 @@ def test_a_paused_session_steps_one_tick_and_the_load_changes_live(session: Live
     n = robot.n_arm
     assert np.abs(session.plant.measure().tau_measured[n:] - tau_before[n:]).max() > 0.5
     assert any(e.kind == "load" for e in session.events_after(0))
+
+
+def test_a_drag_released_during_a_long_push_leaves_only_the_push(session: LiveSession) -> None:
+    """Drags and a scripted push at once; the drags end while the push goes on: their forces go with them."""
+    body, point = tcp_handle_point(session.robot, "right")
+    session.submit(SetHandle("c", body, point, (0.5, 3.0, 0.5), 1000.0))  # far: clamped to the handle limit
+    push = PushProfile("left", (0.0, 1.0, 0.0), 20.0, 0.0, 0.6)
+    session.submit(ScriptedPush(push))
+    for _ in range(250):
+        session.tick()
+    assert np.linalg.norm(session.plant.push_force_n("right")) == pytest.approx(MAX_HANDLE_FORCE_N, rel=1e-6)
+    session.submit(ReleaseHandle("c", body))
+    session.tick()
+    session.tick()
+    assert not session.plant.push_force_n("right").any()
+    assert not session.plant.data.xfrc_applied[session.robot.mj_model.body(body).id].any()
+    assert session.forces.scripted is not None  # the push goes on, as it was
+    left, (_, start_s) = session.plant.push_force_n("left"), session.forces.scripted
+    t_s = session.plant.t_s - session.plant.dt_s  # the last step's force was set before it
+    np.testing.assert_allclose(left, push.unit() * push.magnitude_n(t_s - start_s), atol=1e-9)
+    assert np.linalg.norm(left) > 10.0
+
+
+def test_a_drag_given_and_released_while_paused_shows_as_it_will_act(session: LiveSession) -> None:
+    session.submit(Pause(True))
+    session.tick()
+    t0 = session.plant.t_s
+    body, point = tcp_handle_point(session.robot, "left")
+    session.submit(SetHandle("c", body, point, (0.5, 3.0, 0.5), 1000.0))
+    session.tick()
+    assert np.linalg.norm(session.plant.push_force_n("left")) == pytest.approx(MAX_HANDLE_FORCE_N, rel=1e-6)
+    session.submit(ReleaseHandle("c", body))
+    session.tick()
+    session.tick()
+    assert not session.plant.push_force_n("left").any()
+    session._publish(force=True)
+    assert not session.snapshot().applied_n.any()
+    assert session.plant.t_s == t0  # still paused: nothing was stepped
