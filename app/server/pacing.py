@@ -49,9 +49,11 @@ class LoopStats:
 
     def summary(self) -> dict[str, float]:
         """The loop's timing: SUMMARY_KEYS, each a float."""
-        lag = np.array(self.lag_s) if self.lag_s else np.zeros(1)
-        tick = np.array(self.tick_s) if self.tick_s else np.zeros(1)
-        w = self.rate_window
+        # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread appends
+        # (iterating the deque itself raises "deque mutated during iteration" then)
+        lag = np.array(self.lag_s.copy()) if self.lag_s else np.zeros(1)
+        tick = np.array(self.tick_s.copy()) if self.tick_s else np.zeros(1)
+        w = self.rate_window.copy()
         rate = (len(w) - 1) / (w[-1] - w[0]) if len(w) > 1 and w[-1] > w[0] else 0.0
         return {
             "rate_hz": float(rate),

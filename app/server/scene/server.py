@@ -279,7 +279,7 @@ class SceneServer:
                     if t0 >= next_plot:
                         next_plot = t0 + 1.0 / PLOT_HZ
             except SCENE_ERRORS as exc:
-                log.warning("scene update failed: %s: %s", type(exc).__name__, exc)
+                log.warning("scene update failed: %s: %s", type(exc).__name__, exc, exc_info=exc)
                 self._stop.wait(1.0)
             except Exception:  # anything else (a bug, a file that breaks a parser): the panel keeps updating
                 log.exception("scene update failed unexpectedly; going on")
