@@ -131,6 +131,7 @@ class RssPeak:
         self._thread.join()
 
 
+@pytest.mark.slow
 def test_four_mcap_and_four_figure_exports_at_once_build_each_once_within_200_mb(
     served: Served, joint_names: tuple[str, ...], children: Children
 ) -> None:
@@ -179,6 +180,7 @@ def test_a_build_is_cancelled_when_its_client_leaves(
     assert not list((served.state.runs.folder / "exports").glob("*")), "a cancelled build left a file"
 
 
+@pytest.mark.slow
 def test_a_2_mb_note_neither_stalls_the_figure_nor_the_servers_exit(
     tmp_path: Path, joint_names: tuple[str, ...], children: Children
 ) -> None:
@@ -259,6 +261,7 @@ def test_a_csv_symlink_out_of_the_data_folder_is_never_served(
     assert httpx.get(f"{served.base}/api/runs/{run_id}", timeout=10.0).status_code == 409
 
 
+@pytest.mark.slow
 def test_builds_wait_their_turn_and_refuse_beyond_the_queue(
     served: Served, joint_names: tuple[str, ...], children: Children, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -154,6 +154,7 @@ def test_startup_reports_learning_then_runs(learning_server: Server) -> None:
     assert (server.data / "cmp_6dof_2.50kg.npz").is_file()
 
 
+@pytest.mark.slow
 def test_landing_page_docs_and_static(server: Server) -> None:
     c = server.client
     page = c.get("/")
@@ -305,6 +306,7 @@ def test_pause_resume_reset(server: Server) -> None:
 
 
 # -- stored data ----------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_recorded_run_downloads_with_the_log_columns(server: Server, columns: list[str]) -> None:
     c = server.client
     decimation = 5
@@ -680,6 +682,7 @@ def test_six_concurrent_recording_clients_get_one_recording_and_their_own_answer
         assert stop.status_code == 200 and not stop.json()["recording"] and stop.json()["meta"]["stopped_utc"]
 
 
+@pytest.mark.slow
 def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
     """The finding: a NaN from the Handle k slider was shared by all clients; then every other drag gave 0 N,
     a drag in progress kept its last force, and pose updates dropped to 6/s."""
@@ -734,6 +737,7 @@ def test_a_nan_slider_message_breaks_nothing(server: Server) -> None:
     assert health["ready"], health
 
 
+@pytest.mark.slow
 def test_a_server_bound_beyond_loopback_needs_its_token_from_everyone(server: Server, tmp_path: Path) -> None:
     """Bound to 0.0.0.0 (tested over 127.0.0.1 only): the URL with ?token= is printed; without it 401/403."""
     data = tmp_path / "data"
@@ -875,6 +879,7 @@ def test_unwritable_data_folder_is_refused(tmp_path: Path, capsys: pytest.Captur
     assert "not writable" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_and_completes_the_recording(data_copy: Path, tmp_path: Path, columns: list[str]) -> None:
     """SIGINT ends the server with 0, and the open run log is complete (a server of its own: it ends it)."""
     with ready_server(data_copy, tmp_path / "server.log") as server:
@@ -897,6 +902,7 @@ def ctrl_c_while_recording(server: Served, columns: list[str]) -> None:
     assert f"closed the recording {run_id}" in log and "stopped" in log
 
 
+@pytest.mark.slow
 def test_the_scene_sends_a_pose_only_when_it_moved_beyond_the_deadband(server: Server) -> None:
     """The finding: with the trajectory stopped, the held arms' sub-pixel tremor still sent about 300 pose
     messages a second to every browser, each a redraw (software WebGL: a whole core). Now a node's pose is

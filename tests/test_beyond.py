@@ -26,6 +26,7 @@ def pushed_metrics(robot, reference, config, variant, push=PUSH):  # type: ignor
 
 
 @pytest.mark.parametrize("push", [PUSH, PushProfile("right", (1.0, -1.0, 1.0), 20.0, 2.5, 3.0)], ids=["left", "right"])
+@pytest.mark.slow
 def test_displacement_translation_is_stable_and_moves_the_other_arm_along(robot, short_reference, push) -> None:  # type: ignore[no-untyped-def]
     config = ControllerConfig(vft_translation="displacement")
     for variant in ("vft", "entire"):
@@ -54,6 +55,7 @@ def redundant():  # type: ignore[no-untyped-def]
     return robot, reference_from_cmp(robot, cmp)
 
 
+@pytest.mark.slow
 def test_redundant_arms_keep_the_table_one_claims(redundant) -> None:  # type: ignore[no-untyped-def]
     robot, reference = redundant
     assert robot.n_q == 14
@@ -74,6 +76,7 @@ def null_space_deviation_rad(robot: Robot, q: np.ndarray, q_d: np.ndarray) -> fl
     return float(np.linalg.norm((np.eye(robot.n_q) - np.linalg.pinv(J) @ J) @ (q - q_d)))
 
 
+@pytest.mark.slow
 def test_redundant_null_space_task_keeps_the_demonstrated_posture(redundant) -> None:  # type: ignore[no-untyped-def]
     robot, reference = redundant
     # the IK kept the demonstrated (home) posture in the null space: E1 stays near 0 along the task

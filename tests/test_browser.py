@@ -70,6 +70,7 @@ def open_landing(page: Page, server: Server, query: str = "?scene=0") -> None:
     expect(page.locator("#status")).to_have_attribute("data-status", "running", timeout=UI_HANG_MS)
 
 
+@pytest.mark.slow
 def test_landing_page_shows_live_metrics(page: Page, server: Server) -> None:
     open_landing(page, server)
     expect(page.locator("h1")).to_contain_text("Bimanual")

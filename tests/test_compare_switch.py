@@ -86,6 +86,7 @@ def compare_events_after(served: Served, seq: int) -> int:
     return sum(e["kind"] == "compare" for e in events)
 
 
+@pytest.mark.slow
 def test_compare_mode_is_switched_on_and_off_through_the_api(served: Served) -> None:
     before = state_of(served)
     assert before["rigs"] == []
@@ -262,6 +263,7 @@ def rebuilt_for(scene: SceneServer, state: ServerState, session: LiveSession, co
     return len(nodes.roots)
 
 
+@pytest.mark.slow
 def test_the_scene_rebuilds_the_other_rigs_when_their_count_changes(
     robot: Robot, learned_cmp: CMP, reference: Reference, tmp_path: Path
 ) -> None:
@@ -284,6 +286,7 @@ def test_the_scene_rebuilds_the_other_rigs_when_their_count_changes(
         scene.stop()
 
 
+@pytest.mark.slow
 def test_the_scene_panel_switches_compare_mode_and_the_scene_follows(  # type: ignore[no-untyped-def]
     robot: Robot, short_cmp, tmp_path: Path
 ) -> None:

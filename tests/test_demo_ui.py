@@ -237,6 +237,7 @@ def wait_message(page: Page, pattern: str, timeout_s: float = HANG_S) -> str:
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_the_page_holds_at_390_px_without_horizontal_overflow(browser: Browser, server: Server) -> None:
     r = server.post("/api/runs/start", {"note": "a note long enough to need the whole width of a phone"})
     assert r.status_code == 200, r.text
@@ -372,6 +373,7 @@ def test_keys_pause_step_reset_push_and_pick_variants(page: Page, server: Server
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_page_and_scene_use_the_same_names(page: Page, server: Server, browser: Browser) -> None:
     assert page.evaluate("window.demoPage.labels") == LABELS
     playing = server.state()["playing"]
@@ -440,6 +442,7 @@ def test_gains_and_translation_from_the_page(page: Page, server: Server) -> None
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_load_and_cmp_controls_reach_the_api_or_say_why_not(page: Page, server: Server) -> None:
     form = page.locator("#load-form")
     form.locator("select[name=arm]").select_option("left")
@@ -462,6 +465,7 @@ def test_load_and_cmp_controls_reach_the_api_or_say_why_not(page: Page, server: 
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_a_click_on_a_link_puts_a_handle_there_or_says_why_not(browser: Browser, server: Server) -> None:
     import mujoco
     from test_browser_demo import open_scene, screen_point
@@ -499,6 +503,7 @@ def test_a_click_on_a_link_puts_a_handle_there_or_says_why_not(browser: Browser,
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_keys_work_in_the_embedded_scene(browser: Browser, server: Server) -> None:
     """Focus in the scene's frame (a click on its empty floor): the page's keys still act."""
     embedded = open_page(browser, server, {"width": 1400, "height": 900}, scene=True)
@@ -521,6 +526,7 @@ def test_keys_work_in_the_embedded_scene(browser: Browser, server: Server) -> No
 
 
 @pytest_browser
+@pytest.mark.slow
 def test_keys_work_on_the_standalone_scene_page(browser: Browser, server: Server) -> None:
     """/scene/ alone (viser's page, with the demo's key script added): the same keys act on the loop, once each."""
     before, names = server.state()["variant"], list(VARIANTS)

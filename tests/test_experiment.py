@@ -84,6 +84,7 @@ def test_push_profile_validation() -> None:
         ["--variant", "rec", "--load", "inf"],
     ],
 )
+@pytest.mark.slow
 def test_bad_experiment_flags_exit_2_with_a_message(args: list[str]) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "app", "experiment", *args], capture_output=True, text=True, timeout=60

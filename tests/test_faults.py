@@ -101,6 +101,7 @@ def test_a_client_gone_mid_drag_releases_its_force_within_100_ms(session: LiveSe
     assert released.tick - gone_tick <= 100, f"the force outlived the client by {released.tick - gone_tick} ticks"
 
 
+@pytest.mark.slow
 def test_a_killed_server_leaves_a_readable_run_log(short_cmp, tmp_path) -> None:  # type: ignore[no-untyped-def]
     data = tmp_path / "data"
     data.mkdir()
@@ -453,6 +454,7 @@ def test_a_killed_loop_process_is_restarted_and_its_recording_marked(remote: Ses
     assert came_true(lambda: remote.result(stop) is not None)
 
 
+@pytest.mark.slow
 def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess) -> None:
     assert came_true(lambda: remote.health().ready), remote.health()  # (the shared loop may be restarting)
     pid, restarts = remote.pid, remote.restart_count
@@ -478,6 +480,7 @@ def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess
     assert remote.pid != pid
 
 
+@pytest.mark.slow
 def test_restarts_are_bounded(robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
     import app.server.remote as remote_module
 
@@ -523,6 +526,7 @@ def is_running(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 def test_the_loop_process_dies_with_a_killed_server_even_with_a_full_pipe(short_cmp, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     data = tmp_path / "data"
     data.mkdir()

@@ -118,6 +118,7 @@ def fuzz_operation(
 
 
 @pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE], ids=lambda m: m.value)
+@pytest.mark.slow
 def test_no_request_makes_a_server_error(served: Served, mode: GenerationMode) -> None:
     schema = schemathesis.openapi.from_url(f"{served.base}/openapi.json")
     operations = [result.ok() for result in schema.get_all_operations()]
@@ -195,6 +196,7 @@ def state(base: str) -> dict[str, Any]:
     return dict(r.json()) if r.status_code == 200 else {}
 
 
+@pytest.mark.slow
 def test_the_run_operations_fuzzed_with_a_real_run_id_make_no_server_error(served: Served) -> None:
     """Every operation on a run's path gets a real run's id, the rest of its request generated: random ids
     only reach the 404s, this reaches the code that reads, streams and exports a run."""

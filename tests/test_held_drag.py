@@ -53,6 +53,7 @@ def link_ids(session: LiveSession) -> list[int]:
     return [b for b in range(m.nbody) if "/link" in m.body(b).name or m.body(b).name.endswith("/payload")]
 
 
+@pytest.mark.slow
 def test_a_drag_held_at_the_largest_force_for_90_s_never_folds_the_arms(session: LiveSession, tmp_path: Path) -> None:
     late = LateSession(session)
     state = ServerState(data_dir=tmp_path, runs=session.runs, session=late, status="running")  # type: ignore[arg-type]

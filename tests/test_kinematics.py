@@ -159,6 +159,7 @@ def test_the_half_way_rotation_is_pinocchios_exp_of_half_the_log(rng: np.random.
     np.testing.assert_allclose(R_1.T @ half @ R_1.T @ half, R_1.T @ R_2, atol=1e-9)  # (R_1^T R_abs)^2 = R_2^1
 
 
+@pytest.mark.slow
 def test_the_damped_solve_is_exact_when_regular_and_bounded_when_singular(rng: np.random.Generator) -> None:
     from app.linalg import damped_pinv_solve
 

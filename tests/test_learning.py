@@ -40,6 +40,7 @@ def test_compliant_execution_with_tau_rec_tracks_and_without_it_sags(robot: Robo
     assert none_rel > 10.0 * rec_rel
 
 
+@pytest.mark.slow
 def test_load_or_learn_stores_then_loads_and_sets_aside_a_corrupt_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
     robot, cmp, path = load_or_learn(2.5, folder=tmp_path)
     assert path.name == cmp_filename(2.5, False) and path.exists()
@@ -58,6 +59,7 @@ def test_an_unwritable_data_folder_is_a_clear_error(tmp_path) -> None:  # type: 
         data_dir(blocker / "sub")
 
 
+@pytest.mark.slow
 def test_a_generalized_cmp_tracks_nearly_as_well_as_a_directly_learned_one() -> None:
     config = LearnConfig(task=TaskSpec(duration_s=6.0))
     cmps = [learn_cmp(Robot(RobotConfig(load_kg=m)), config)[0] for m in (0.5, 1.5, 3.0, 4.0)]

@@ -94,6 +94,7 @@ def test_the_pause_leaves_out_one_arms_tau_vft_inside_its_window(robot: Robot, s
         ControllerConfig(vft_pause=VftPause("left", 2.0, 1.0))
 
 
+@pytest.mark.slow
 def test_the_cli_takes_both_options_and_says_how_the_hold_is_switched() -> None:
     parser = build_parser()
     for command in ("experiment", "table"):

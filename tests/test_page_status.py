@@ -36,6 +36,7 @@ CASES = [
 
 
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="no Chromium")
+@pytest.mark.slow
 def test_the_page_shows_healths_reason_for_every_loop_state(tmp_path: Path) -> None:
     with served_app(tmp_path) as served, chromium() as browser:
         page = browser.new_page()

@@ -259,6 +259,7 @@ def test_slow_clients_meet_a_header_timeout_and_the_api_keeps_answering(tmp_path
                 s.close()
 
 
+@pytest.mark.slow
 def test_a_request_body_that_never_comes_gets_408(in_process: InProcess) -> None:
     with socket.create_connection(("127.0.0.1", in_process.port), timeout=30.0) as s:
         s.sendall(

@@ -53,6 +53,7 @@ def supervised(robot: Robot, short_cmp: Any, folder: Path) -> SessionProcess:
     return SessionProcess(robot, path, RunStore(folder / "runs"))
 
 
+@pytest.mark.slow
 def test_a_loop_thread_that_stops_ticking_in_a_live_process_is_restarted(  # type: ignore[no-untyped-def]
     robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -80,6 +81,7 @@ def test_a_loop_thread_that_stops_ticking_in_a_live_process_is_restarted(  # typ
         proc.stop()
 
 
+@pytest.mark.slow
 def test_a_failed_loop_says_so_and_one_request_recovers_it(  # type: ignore[no-untyped-def]
     robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -217,6 +219,7 @@ def test_the_run_log_is_opened_off_the_loop_thread(session: LiveSession, monkeyp
     assert threads and threads[0].startswith("run-opener") and threads[0] != "control-loop"
 
 
+@pytest.mark.slow
 def test_a_restart_request_replaces_a_running_loop_and_answers_once_it_ticks(  # type: ignore[no-untyped-def]
     robot: Robot, short_cmp, tmp_path: Path
 ) -> None:
