@@ -29,6 +29,7 @@ from app.server.proxy import close_share_feature, guarded_internal_port
 from app.server.scene.gui import SceneGui
 from app.server.scene.handles import ForceHandles
 from app.server.scene.link_handles import LinkHandles
+from app.server.scene.loop_safe import install as install_loop_safe_events
 from app.server.scene.meshes import RobotNodes, build_robot_nodes, place, set_abs_frames_visible, update_nodes
 from app.server.scene.rigs import (
     RigNodes,
@@ -141,6 +142,7 @@ class SceneServer:
         """
         if self._server is not None:
             raise RuntimeError("the scene server is already started")
+        install_loop_safe_events()  # before viser makes its message buffers (app.server.scene.loop_safe)
         with guarded_internal_port():  # only the proxy's requests pass the handshake
             server = viser.ViserServer(host=self._host, port=self._port, verbose=False)
         try:
