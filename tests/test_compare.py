@@ -27,6 +27,7 @@ from app.server.mcap_export import mcap_bytes, mcap_channels, rig_topic
 from app.server.protocol import (
     Pause,
     PlayTrajectory,
+    ReleaseHandle,
     Reset,
     ScriptedPush,
     SetGains,
@@ -126,6 +127,29 @@ def test_a_drag_on_the_main_rig_is_felt_as_the_same_world_force_by_every_rig(
     state = session.snapshot().rigs
     for r in state[1:]:
         np.testing.assert_array_equal(r.applied_n, state[0].applied_n)
+
+
+def test_a_drag_given_and_released_while_paused_is_the_same_force_on_every_rig(
+    session: LiveSession, robot: Robot
+) -> None:
+    assert session.compare is not None
+    members = session.compare.members
+    session.submit(Pause(True))
+    session.tick()
+    body, point = tcp_handle_point(robot, "right")
+    target = tuple(float(v) for v in session.snapshot().tcp_m[1] + np.array([0.0, 0.0, 0.08]))
+    session.submit(SetHandle("c1", body, point, target, 200.0))  # type: ignore[arg-type]
+    session.tick()
+    main_f = members[0].applied_n()
+    assert float(np.linalg.norm(main_f[1])) == pytest.approx(200.0 * 0.08, rel=0.01)
+    for m in members[1:]:
+        np.testing.assert_array_equal(m.applied_n(), main_f)
+    session.submit(ReleaseHandle("c1", body))
+    session.tick()
+    session.tick()
+    for m in members:
+        assert not m.applied_n().any()
+        assert (DRAG_CLIENT, "right") not in m.rig.forces.constant
 
 
 def test_the_followers_follow_the_main_rigs_reset_and_trajectory_commands(session: LiveSession) -> None:

@@ -154,7 +154,26 @@ class RigSet:
         main = self.members[0]
         main.rig.step_into(main.table, 0)
         main.stepped = True
-        drag = self._drag_n(main.rig)
+        self._pass_on_drags()
+        for m in self.followers:
+            try:
+                m.rig.step_into(m.table, 0)
+            except DivergenceError as exc:
+                raise DivergenceError(f"the {m.spec.name} rig diverged: {exc}") from exc
+            m.stepped = True
+        self._track_push()
+
+    def apply_forces(self) -> None:
+        """Every rig's forces for the coming step, set without stepping (while paused): the main rig's
+        from its pose, then its drags passed on to the others, as a step does."""
+        self.members[0].rig.apply_forces()
+        self._pass_on_drags()
+        for m in self.followers:
+            m.rig.apply_forces()
+
+    def _pass_on_drags(self) -> None:
+        """The main rig's drag forces as applied (its last forces.apply) become every other rig's."""
+        drag = self._drag_n(self.members[0].rig)
         for m in self.followers:
             constant = m.rig.forces.constant
             for arm, f in zip(ARMS, drag, strict=True):
@@ -162,12 +181,6 @@ class RigSet:
                     constant.pop((DRAG_CLIENT, arm), None)
                 else:
                     constant[(DRAG_CLIENT, arm)] = f
-            try:
-                m.rig.step_into(m.table, 0)
-            except DivergenceError as exc:
-                raise DivergenceError(f"the {m.spec.name} rig diverged: {exc}") from exc
-            m.stepped = True
-        self._track_push()
 
     def reset(self) -> None:
         """After the session reset its rigs (every one: the handlers do): no rig has ticked since."""

@@ -375,8 +375,11 @@ class LiveSession:
         self._apply_commands()
         self._check_recorder()
         if self._paused and not self._step_pending:
-            for rig in self.rigs:  # a drag or push given or released while paused shows as it will act
-                rig.apply_forces()
+            # a drag or push given or released while paused shows as it will act (on every rig)
+            if self.compare is not None:
+                self.compare.apply_forces()
+            else:
+                self.rig.apply_forces()
             self._publish(force=self._tick % SNAPSHOT_EVERY_TICKS == 0)
             return
         stepped, self._step_pending = self._step_pending, False
