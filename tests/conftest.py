@@ -14,9 +14,7 @@ Servers (tests/serving.py has the helpers: ready_server, wait_until, wait_ticks,
                      that kills, fills or corrupts a server starts its own with ``ready_server(data_copy, ...)``.
 Workers: the suite runs on two pytest-xdist workers (pyproject's addopts, ``--dist loadfile``), so each
 file runs in one worker and its module fixtures are made once; a session fixture is made once per worker
-that needs it. ``-n 0`` runs everything in one process. The files with the most slow tests are handed
-out first (pytest_collection_modifyitems, with ``--no-loadscope-reorder``), so the two workers do not
-end on a long file each after the many short ones.
+that needs it. ``-n 0`` runs everything in one process.
 Timing: a test waits in the loop's own time (its tick counter: wait_ticks, or /api/state ``tick``) with
 HANG_S as a wall-clock ceiling that only catches a hang; figures that must be fast are benchmarks
 (``@pytest.mark.benchmark``, deselected by default), never assertions.
@@ -25,7 +23,6 @@ HANG_S as a wall-clock ceiling that only catches a hang; figures that must be fa
 from __future__ import annotations
 
 import shutil
-from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -112,11 +109,4 @@ def shared_server(learned_data: Path, tmp_path_factory: pytest.TempPathFactory) 
     data = Path(shutil.copytree(learned_data, tmp / "data"))
     with ready_server(data, tmp / "server.log") as served:
         yield served
-
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """The files with the most slow tests first, each file's tests in their own order (a stable sort)."""
-    slow = Counter(item.path for item in items if item.get_closest_marker("slow"))
-    first = {path: i for i, path in reversed(list(enumerate(item.path for item in items)))}
-    items.sort(key=lambda item: (-slow[item.path], first[item.path]))
 
