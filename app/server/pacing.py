@@ -25,6 +25,9 @@ GIL_SWITCH_INTERVAL_S = 0.0005
 MAX_LAG_S = 0.25
 
 
+#: How often LoopStats.summary() computes its percentiles again [ticks]: it is read at every publication
+#: (60 Hz), and sorting its 5000 samples each time took a share of the loop process worth saving.
+PERCENTILES_EVERY_TICKS = 100
 #: The keys of LoopStats.summary(), read by the API's LoopSummary and the scene's metrics panel.
 SUMMARY_KEYS = (
     "rate_hz", "lag_p50_ms", "lag_p99_ms", "tick_p50_us", "tick_p99_us", "overruns", "ticks", "last_tick_monotonic",
@@ -41,6 +44,8 @@ class LoopStats:
     tick_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
     overruns: int = 0
     rate_window: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2001))
+    _percentiles: dict[str, float] = field(default_factory=dict, repr=False)
+    _percentiles_at: int = field(default=-PERCENTILES_EVERY_TICKS, repr=False)
 
     @property
     def last_tick_monotonic(self) -> float:
@@ -48,19 +53,26 @@ class LoopStats:
         return self.beat.last_monotonic
 
     def summary(self) -> dict[str, float]:
-        """The loop's timing: SUMMARY_KEYS, each a float."""
-        # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread appends
-        # (iterating the deque itself raises "deque mutated during iteration" then)
-        lag = np.array(self.lag_s.copy()) if self.lag_s else np.zeros(1)
-        tick = np.array(self.tick_s.copy()) if self.tick_s else np.zeros(1)
+        """The loop's timing: SUMMARY_KEYS, each a float (the percentiles at most PERCENTILES_EVERY_TICKS old)."""
+        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS or not self._percentiles:
+            # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread
+            # appends (iterating the deque itself could see it change)
+            lag_ms = np.array(self.lag_s.copy()) * 1e3 if self.lag_s else np.zeros(1)
+            tick_us = np.array(self.tick_s.copy()) * 1e6 if self.tick_s else np.zeros(1)
+            lag_p50, lag_p99 = np.percentile(lag_ms, (50, 99))
+            tick_p50, tick_p99 = np.percentile(tick_us, (50, 99))
+            self._percentiles = {
+                "lag_p50_ms": float(lag_p50),
+                "lag_p99_ms": float(lag_p99),
+                "tick_p50_us": float(tick_p50),
+                "tick_p99_us": float(tick_p99),
+            }
+            self._percentiles_at = self.ticks
         w = self.rate_window.copy()
         rate = (len(w) - 1) / (w[-1] - w[0]) if len(w) > 1 and w[-1] > w[0] else 0.0
         return {
             "rate_hz": float(rate),
-            "lag_p50_ms": float(np.percentile(lag, 50) * 1e3),
-            "lag_p99_ms": float(np.percentile(lag, 99) * 1e3),
-            "tick_p50_us": float(np.percentile(tick, 50) * 1e6),
-            "tick_p99_us": float(np.percentile(tick, 99) * 1e6),
+            **self._percentiles,
             "overruns": float(self.overruns),
             "ticks": float(self.ticks),
             "last_tick_monotonic": float(self.last_tick_monotonic),

@@ -45,7 +45,9 @@ class LoopSafeEvent(asyncio.Event):
         if running is self._owner:
             super().set()
             return
-        self._value = True  # type: ignore[attr-defined]  # asyncio.Event's own flag
+        if self._value:  # type: ignore[has-type]  # set already: its waiters are woken, or will be
+            return  # (a consumer that clears it after this read scans the buffer afterwards anyway)
+        self._value = True  # asyncio.Event's own flag
         with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits any more
             self._owner.call_soon_threadsafe(self._wake)
 
