@@ -251,7 +251,6 @@ def rebuilt_for(scene: SceneServer, state: ServerState, session: LiveSession, co
     np.testing.assert_allclose(scene.server.initial_camera.position, position)
     np.testing.assert_allclose(scene.server.initial_camera.look_at, look_at)
     assert scene.nodes.body_frames == main_frames  # the main rig's nodes (and its handles) stay
-    state.scene_clients = 1  # a browser looks (as the scene counts viser's clients): poses are sent
     if names:  # the new followers follow their rigs' snapshots
         for _ in range(50):
             session.tick()

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from inprocess import tick_until_answered
-from serving import HANG_S, api_tick, came_true, serve_command, wait_for_value, wait_ticks, wait_until
+from serving import HANG_S, api_tick, came_true, ready_request, serve_command, wait_for_value, wait_ticks, wait_until
 
 from app.bench.server import free_port
 from app.cmp.store import cmp_filename
@@ -538,7 +538,9 @@ def test_the_loop_process_dies_with_a_killed_server_even_with_a_full_pipe(short_
     try:
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=5.0)
         assert came_true(lambda: _health(client).get("ready") is True)
-        run_id = client.post("/api/runs/start", json={"decimation": 10}).json()["run_id"]
+        started = ready_request(client, "POST", "/api/runs/start", json={"decimation": 10})  # 503 while loaded
+        assert started.status_code == 200, started.text
+        run_id = started.json()["run_id"]
         loops = [p for p in child_pids(proc.pid) if "control-loop" in _cmdline(p) or _is_python(p)]
         assert loops, "no loop process found"
         os.kill(proc.pid, signal.SIGSTOP)  # nobody reads the loop's output pipe any more: it fills

@@ -244,17 +244,12 @@ def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
         for name, frame in scene.nodes.body_frames.items():
             assert frame.name == f"/robot/{name}"
 
-        b = model.body("left/link7").id
-        frame = scene.nodes.body_frames["left/link7"]
-        built_at = np.array(frame.position)
-        for _ in range(2000):  # with nobody looking, the nodes stand (no pose is sent)
+        for _ in range(300):  # the update thread follows the snapshots
             session.tick()
         snap = session.snapshot()
-        assert np.abs(snap.body_pos[b] - built_at).max() > POSE_DEADBAND_M  # the arm moved meanwhile
-        time.sleep(0.5)  # updates at 30 Hz: several would have come
-        np.testing.assert_array_equal(frame.position, built_at)
-        state.scene_clients = 1  # a browser connected (as the scene counts viser's clients)
-        # the update thread follows the snapshots, to within its deadband (a move below it is not sent)
+        b = model.body("left/link7").id
+        frame = scene.nodes.body_frames["left/link7"]
+        # to within its deadband (a move below it is not sent to the browsers)
         assert came_true(lambda: np.abs(frame.position - snap.body_pos[b]).max() <= POSE_DEADBAND_M)
     finally:
         scene.stop()

@@ -293,14 +293,6 @@ class SceneServer:
         if rig_names(snap) != self.rig_nodes.built_for:
             self._rebuild_rigs(session, snap)
         self.handles.refresh(snap)
-        if self._state.scene_clients > 0:  # nobody looks: no poses to send (a client that comes gets the next)
-            self._update_poses(snap, gui)
-        if gui:
-            self.gui.sync(session, snap)
-        if plots:
-            self.gui.update_plots(session)
-
-    def _update_poses(self, snap: Snapshot, gui: bool) -> None:
         server = self.server
         with server.atomic():
             update_nodes(self.nodes, snap, bool(self.gui.gui_show_frames.value))
@@ -309,3 +301,7 @@ class SceneServer:
             for gizmo, i in self.handles.idle_gizmos(connected):
                 place(gizmo, snap.tcp_m[i])
             self.links.refresh(snap, connected)
+        if gui:
+            self.gui.sync(session, snap)
+        if plots:
+            self.gui.update_plots(session)
