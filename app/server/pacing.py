@@ -54,7 +54,7 @@ class LoopStats:
 
     def summary(self) -> dict[str, float]:
         """The loop's timing: SUMMARY_KEYS, each a float (the percentiles at most PERCENTILES_EVERY_TICKS old)."""
-        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS or not self._percentiles:
+        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS:  # (the first call always)
             # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread
             # appends (iterating the deque itself could see it change)
             lag_ms = np.array(self.lag_s.copy()) * 1e3 if self.lag_s else np.zeros(1)

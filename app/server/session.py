@@ -372,14 +372,15 @@ class LiveSession:
             self._tick += 1
 
     def _tick_once(self) -> None:
-        self._apply_commands()
+        took_commands = self._apply_commands()
         self._check_recorder()
         if self._paused and not self._step_pending:
-            # a drag or push given or released while paused shows as it will act (on every rig)
-            if self.compare is not None:
-                self.compare.apply_forces()
-            else:
-                self.rig.apply_forces()
+            if took_commands:  # a drag or push given or released while paused shows as it will act, on
+                # every rig (the pose stands, so nothing else changes the forces)
+                if self.compare is not None:
+                    self.compare.apply_forces()
+                else:
+                    self.rig.apply_forces()
             self._publish(force=self._tick % SNAPSHOT_EVERY_TICKS == 0)
             return
         stepped, self._step_pending = self._step_pending, False
@@ -427,14 +428,15 @@ class LiveSession:
         self._publish(force=False)
 
     # -- commands ----------------------------------------------------------------------------------
-    def _apply_commands(self) -> None:
+    def _apply_commands(self) -> bool:
+        """Apply every queued command; whether there was any."""
         if not self._commands.queue:  # nothing queued (the usual tick): no lock, no exception
-            return
+            return False
         while True:
             try:
                 seq, cmd = self._commands.get_nowait()
             except queue.Empty:
-                return
+                return True
             try:
                 self._apply(seq, cmd)
             except BimanualCmpError as exc:  # a refused command never stops the loop
