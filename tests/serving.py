@@ -256,6 +256,23 @@ FRAME_CAP_SCRIPT = """(() => {
 })();"""
 
 
+#: How many frames a freshly opened scene renders before a test points at it: its nodes (the robot and
+#: this client's handles, which come after the panel) are in three.js's scene graph, placed by a render, so
+#: a click's ray meets them. Counted in the browser's own frames, so a loaded machine that renders slowly
+#: waits longer, and an idle one does not sit out a fixed sleep.
+SCENE_SETTLE_FRAMES = 10
+WAIT_FRAMES_SCRIPT = """(n) => new Promise((resolve) => {
+  let left = n;
+  const frame = () => (--left <= 0 ? resolve(true) : requestAnimationFrame(frame));
+  requestAnimationFrame(frame);
+})"""
+
+
+def wait_frames(page: Any, n: int = SCENE_SETTLE_FRAMES) -> None:
+    """Return once the page has rendered n more animation frames (held to TEST_FRAME_HZ by chromium())."""
+    page.evaluate(WAIT_FRAMES_SCRIPT, n)
+
+
 #: How long a screenshot (a picture to look at, which no test asserts on) may take [ms]. Chromium
 #: rendering the scene in software on a loaded machine has taken longer than UI_HANG_MS for one.
 SCREENSHOT_MS = 60_000

@@ -945,3 +945,30 @@ def test_the_scene_sends_a_pose_only_when_it_moved_beyond_the_deadband(server: S
         band = POSE_DEADBAND_M if kind == "SetPositionMessage" else POSE_DEADBAND
         steps = [float(np.abs(b - a).max()) for a, b in itertools.pairwise(values)]
         assert all(step > 0.99 * band for step in steps), (name, kind, min(steps))
+
+
+def test_the_scene_turns_viser_s_default_environment_map_off(server: Server) -> None:
+    """A browser rendering WebGL in software spent about 5 s prefiltering viser's default HDRI before its
+    first frame (every click waited behind it), for a picture that looked the same without it: the scene
+    sends every client the message that turns it off."""
+
+    async def environment_messages() -> list[dict[str, Any]]:
+        c = SceneClient(server.port)
+        await c.connect()
+        await c.send_camera()
+        found: list[dict[str, Any]] = []
+        deadline = time.monotonic() + HANG_S
+        while "K_q [Nm/rad]" not in c.gui and time.monotonic() < deadline:  # until the panel is built
+            try:
+                data = await asyncio.wait_for(c.ws.recv(), timeout=1.0)
+            except asyncio.TimeoutError:
+                continue
+            messages = decode_window(data) if isinstance(data, bytes) else []
+            c._note(messages)
+            found += [m for m in messages if m.get("type") == "EnvironmentMapMessage"]
+        await c.close()
+        return found
+
+    found = asyncio.run(environment_messages())
+    assert found, "the scene sent no EnvironmentMapMessage: viser's default HDRI stays on"
+    assert found[-1]["hdri_data"] is None

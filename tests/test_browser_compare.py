@@ -21,6 +21,7 @@ from serving import (
     ready_server,
     save_screenshot,
     set_playing,
+    wait_frames,
     wait_ticks,
 )
 from test_browser_demo import Server, drag_handle
@@ -39,7 +40,6 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not 
 expect = sync_api.expect
 
 VARIANTS = ("rec", "biman", "entire")
-SCENE_SETTLE_MS = 10_000  # software WebGL: the first frames take seconds
 #: Snapshots with the drag's force to compare across the rigs while the handle is held.
 HELD_SNAPSHOTS = 5
 
@@ -75,7 +75,7 @@ def test_a_drag_on_the_main_rig_is_the_same_force_on_every_rig(browser: Browser,
     page.goto(server.scene)
     expect(page.locator("canvas").first).to_be_visible(timeout=UI_HANG_MS)
     expect(page.get_by_text("Compare mode").first).to_be_visible(timeout=UI_HANG_MS)
-    page.wait_for_timeout(SCENE_SETTLE_MS)
+    wait_frames(page)
     out = REPO / "out"
     out.mkdir(exist_ok=True)
     save_screenshot(page, out / "compare_scene.png")

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, Served, chromium, set_playing, wait_until
+from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, Served, chromium, set_playing, wait_frames, wait_until
 
 from app.robot import ARMS
 from app.server.scene.meshes import HANDLE_SCALE as HANDLE_SCALE_M  # the drag handles' size [m]
@@ -32,7 +32,6 @@ from app.server.scene.server import CAMERA_FOV_RAD, framing_camera, home_points
 if TYPE_CHECKING:
     from playwright.sync_api import Browser, Page
 
-SCENE_SETTLE_MS = 8_000  # software WebGL: the first frames take seconds
 LATENCY_SAMPLES_PER_ARM = 8
 LATENCY_VIEWPORT = (1400, 900)
 
@@ -103,7 +102,7 @@ def open_scene(browser: Browser, server: Server, width: int, height: int) -> Pag
     page.goto(server.scene)
     expect(page.locator("canvas").first).to_be_visible(timeout=UI_HANG_MS)
     expect(page.get_by_text("Variant:")).to_be_visible(timeout=UI_HANG_MS)  # the panel is built
-    page.wait_for_timeout(SCENE_SETTLE_MS)
+    wait_frames(page)
     return page
 
 
@@ -160,6 +159,9 @@ def drag_handle(
         for step in range(1, 9):
             page.mouse.move(x, y - 6 * step)
             page.wait_for_timeout(40)
+        # the scene's script may send the drag with its next frames, which a loaded machine renders seconds
+        # apart: the force is read once the page has rendered a few more, not a fixed time after the moves
+        wait_frames(page, 3)
         force = while_held() if while_held is not None else peak_force_within(server, arm, 1000, 1.0)
         page.mouse.up()
         down_wall_s = float(page.evaluate("window.__downs[window.__downs.length - 1]")) / 1e3

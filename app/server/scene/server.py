@@ -164,6 +164,11 @@ class SceneServer:
         server.initial_camera.position, server.initial_camera.look_at = framing_camera(
             framing_points(home_points(), self._n_rigs)
         )
+        # viser lights PBR materials with a default HDRI environment. Our meshes are plain matte colours:
+        # with and without it the scene looked the same in our screenshots, and a browser rendering WebGL
+        # in software (no GPU) spent about 5 s prefiltering it before its first frame, with every click and
+        # key waiting behind it. The default lights and their shadows stay.
+        server.scene.configure_environment_map(hdri=None)
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
         self.gui.build_status(server.gui)
