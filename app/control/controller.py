@@ -26,6 +26,10 @@ from app.errors import InputError
 from app.kinematics import SIGMA_MIN, ArmKinematics
 from app.robot import ARMS, Robot
 
+#: pinocchio's enums, looked up once (the tick passes them every call).
+WORLD = pin.Convention.WORLD
+LOCAL_WORLD_ALIGNED = pin.LOCAL_WORLD_ALIGNED
+
 
 class Controller:
     """Holds the pinocchio workspace, the reference and the law's parameters; ``step`` is one tick.
@@ -154,15 +158,14 @@ class Controller:
         if table is not self._table:
             self._use_table(table)
         model, data = self._model, self._data
-        # into data, which the tick reads through self._rigid: M, nle and the TCPs' placements
-        pin.crba(model, data, q, pin.Convention.WORLD)
+        # into data, which the tick reads through self._rigid: M, nle and the TCPs' placements (getFrameJacobian
+        # sets a frame's placement, data.oMf[f] = data.oMi[parent] * placement, as updateFramePlacement does)
+        pin.crba(model, data, q, WORLD)
         pin.nonLinearEffects(model, data, q, qd)
         f_1, f_2 = self._frames
-        pin.updateFramePlacement(model, data, f_1)
-        pin.updateFramePlacement(model, data, f_2)
-        J_1 = pin.getFrameJacobian(model, data, f_1, pin.LOCAL_WORLD_ALIGNED)
-        J_2 = pin.getFrameJacobian(model, data, f_2, pin.LOCAL_WORLD_ALIGNED)
-        return bool(control_tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2))
+        J_1 = pin.getFrameJacobian(model, data, f_1, LOCAL_WORLD_ALIGNED)
+        J_2 = pin.getFrameJacobian(model, data, f_2, LOCAL_WORLD_ALIGNED)
+        return control_tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2)  # type: ignore[no-any-return]
 
 
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:

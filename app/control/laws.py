@@ -128,7 +128,7 @@ class RigidBodyViews(NamedTuple):
     Controller.step_into refreshes before each tick (so passing them costs nothing per tick).
 
     M (n_q, n_q): crba; nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
-    world [m] (3,) and (3, 3), from updateFramePlacement.
+    world [m] (3,) and (3, 3), which getFrameJacobian sets as it computes the frame's Jacobian.
     """
 
     M: np.ndarray
