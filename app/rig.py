@@ -451,7 +451,7 @@ class Rig:
         meas, clock = self.meas, self.clock
         if self._ticks % self.decimation == 0:
             t_control = clock.t_s if clock.playing else 0.0
-            self.controller.step_into(table, row, t_control, meas.q, meas.qd, meas.tau_measured)
+            self.controller.step_into_measured(table, row, t_control, meas.q, meas.qd, meas.tau_measured)
         elif row != self._last_row:  # the zero-order hold: the last control tick's terms, tau_u among them
             for column in table:
                 column[row] = column[self._last_row]

@@ -234,6 +234,30 @@ def test_gains_changed_in_flight_take_effect_on_the_next_tick(robot: Robot, shor
         np.testing.assert_allclose(c.step(t, q, qd, tau_m).tau_impedance, expected, atol=1e-10)
 
 
+def test_later_ticks_call_the_compiled_tick_directly_with_the_dispatchers_results(
+    robot: Robot, short_reference: Reference
+) -> None:
+    """After a context's first tick the controller calls the compiled version the dispatcher chose, and gets
+    the same terms bit for bit; other dtypes and layouts of the state are converted, not misread."""
+    from app.control import TermsTable
+    from app.control.laws import control_tick
+
+    t, q, qd, tau_m = _off_reference_state(robot, short_reference)
+    direct, dispatched = Controller(robot, short_reference), Controller(robot, short_reference)
+    a, b = TermsTable.zeros(3, robot.n_q), TermsTable.zeros(3, robot.n_q)
+    direct.step_into(a, 0, t, q, qd, tau_m)
+    assert direct._tick is not control_tick and direct._tick.__name__ == "control_tick"
+    dispatched.step_into(b, 0, t, q, qd, tau_m)
+    dispatched._tick = control_tick
+    strided = np.repeat(qd, 2)[::2]  # the same values, not contiguous
+    for row, t_s, state in ((1, t, (q + 0.01, qd, tau_m)), (2, 1, (q.astype(np.float32), strided, tau_m.astype(int)))):
+        direct.step_into(a, row, t_s, *state)
+        dispatched.step_into(b, row, float(t_s), *(np.ascontiguousarray(x, dtype=float) for x in state))
+    assert not np.array_equal(a.q_d[1], a.q_d[2])  # the time was read as 1 s, not as the bits of an int
+    for name, x, y in zip(TermsTable._fields, a, b, strict=True):
+        assert np.array_equal(x, y), name
+
+
 def test_step_into_keeps_every_row_and_step_reuses_its_own(robot: Robot, short_reference: Reference) -> None:
     from app.control import TermsTable
 

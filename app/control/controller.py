@@ -6,6 +6,8 @@ The controller sees only what a real robot's controller sees: time, q, qd and me
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -70,13 +72,15 @@ class Controller:
         self._own_rows = {s: self._own.row(0)._replace(saturated=s) for s in (False, True)}
         self._table = self._own
         self._params = self._law_params(self.config)
-        self._ctx = self._context()
+        self._set_context()
 
-    def _context(self) -> TickContext:
-        """The compiled tick's context from the current reference, parameters, states and table."""
-        return TickContext(
+    def _set_context(self) -> None:
+        """The compiled tick's context from the current reference, parameters, states and table; its
+        compiled version is looked up again on the next tick (_first_tick)."""
+        self._ctx = TickContext(
             self.reference, self._params, self._accel_state, self._force_state, self._rigid, self._table
         )
+        self._tick: Callable[..., bool] = self._first_tick
 
     def _law_params(self, config: ControllerConfig) -> LawParams:
         g, robot, sw = config.gains, self.robot, config.switches
@@ -113,7 +117,7 @@ class Controller:
             self._force_state[:] = 0.0  # the filter updates only while it is in use: no stale force
         self._params = self._law_params(config)
         self.config = config
-        self._ctx = self._context()
+        self._set_context()
 
     def set_reference(self, reference: Reference) -> None:
         """Follow another reference from the next tick (e.g. one instant held at rest, app.server.hold)."""
@@ -124,7 +128,7 @@ class Controller:
                 f"({reference.dt_s} s)"
             )
         self.reference = reference
-        self._ctx = self._context()
+        self._set_context()
 
     def reset(self) -> None:
         """Forget the acceleration filter's state (call when the plant is reset)."""
@@ -142,7 +146,7 @@ class Controller:
 
     def _use_table(self, table: TermsTable) -> None:
         self._table = table
-        self._ctx = self._context()
+        self._set_context()
 
     def step_into(
         self, table: TermsTable, row: int, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray
@@ -150,11 +154,20 @@ class Controller:
         """One tick with its terms written into ``table`` at ``row``; returns whether tau_u was clamped.
 
         Raises:
-            InputError: q, qd or tau_measured is not a float array of shape (n_q,).
+            InputError: q, qd or tau_measured is not an array of shape (n_q,).
         """
         n = (self.robot.n_q,)
         if q.shape != n or qd.shape != n or tau_measured.shape != n:
             raise InputError(f"q, qd and tau_measured must have the shape {n}")
+        q, qd, tau_measured = (np.ascontiguousarray(a, dtype=float) for a in (q, qd, tau_measured))
+        return self.step_into_measured(table, int(row), float(t_s), q, qd, tau_measured)
+
+    def step_into_measured(
+        self, table: TermsTable, row: int, t_s: float, q: np.ndarray, qd: np.ndarray, tau_measured: np.ndarray
+    ) -> bool:
+        """step_into for the types a Rig ticks with, not checked: row an int, t_s a float, and q, qd and
+        tau_measured as a Plant's Measurement holds them, float64, C-ordered, of shape (n_q,) (the compiled
+        tick is called for exactly these types, see _first_tick)."""
         if table is not self._table:
             self._use_table(table)
         model, data = self._model, self._data
@@ -165,7 +178,22 @@ class Controller:
         f_1, f_2 = self._frames
         J_1 = pin.getFrameJacobian(model, data, f_1, LOCAL_WORLD_ALIGNED)
         J_2 = pin.getFrameJacobian(model, data, f_2, LOCAL_WORLD_ALIGNED)
-        return control_tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2)  # type: ignore[no-any-return]
+        return self._tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2)
+
+    def _first_tick(self, *args: Any) -> bool:
+        """The first tick of a context, through numba's dispatcher (which loads or compiles the version for
+        its arguments' types); later ticks call that version directly (compiled_version)."""
+        saturated: bool = control_tick(*args)
+        self._tick = compiled_version(control_tick, args) or control_tick
+        return saturated
+
+
+def compiled_version(dispatcher: Any, args: tuple[Any, ...]) -> Callable[..., Any] | None:
+    """A numba dispatcher's compiled version for the types of ``args`` (None if it has none), to be called
+    with arguments of exactly these types: it skips the dispatcher's resolution of their types, about 1 us
+    of each tick's call (the TickContext's type is not cached by the dispatcher, it is asked for each call)."""
+    compiled = dispatcher.overloads.get(tuple(dispatcher.typeof_pyval(a) for a in args))
+    return None if compiled is None else compiled.entry_point  # type: ignore[no-any-return]
 
 
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:
