@@ -54,7 +54,7 @@ class Controller:
         self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
         placements = [self._data.oMf[f] for f in self._frames]
         self._rigid = RigidBodyViews(
-            self._data.M,
+            self._data.M.T,  # C-ordered: pinocchio's crba fills both triangles, so this is M, read without a copy
             self._data.nle,
             placements[0].translation,
             placements[0].rotation,

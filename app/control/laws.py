@@ -127,7 +127,8 @@ class RigidBodyViews(NamedTuple):
     """pinocchio's results that the tick reads, as views into the Controller's pinocchio Data, which
     Controller.step_into refreshes before each tick (so passing them costs nothing per tick).
 
-    M (n_q, n_q): crba; nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
+    M (n_q, n_q): crba (the transpose view of pinocchio's column-major M, which is symmetric: C-ordered, as
+    the tick's products read it); nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
     world [m] (3,) and (3, 3), which getFrameJacobian sets as it computes the frame's Jacobian.
     """
 
@@ -486,8 +487,8 @@ def control_tick(
     rigid = ctx.rigid  # type: ignore[attr-defined]
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
-    # C-ordered copies (a few hundred numbers): the functions below then compile for the one layout the
-    # Python callers give them too, instead of once more for pinocchio's F-ordered arrays and their views
+    # C-ordered copies of the Jacobian blocks and rotations (M comes C-ordered: no copy): the functions below
+    # then compile for the one layout the Python callers give them too, not once more for pinocchio's F order
     M, nle = np.ascontiguousarray(rigid.M), rigid.nle
     J_1, J_2 = np.ascontiguousarray(J_1_full[:, :n]), np.ascontiguousarray(J_2_full[:, n:])
     tcp_1 = TcpState(rigid.p_1, np.ascontiguousarray(rigid.R_1), J_1)
