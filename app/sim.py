@@ -32,6 +32,8 @@ from app.robot import ARMS, MAX_LOAD_KG, Robot, check_arm
 MAX_PUSH_N = 200.0
 #: The latest start of a scripted push [s] (a task lasts tens of seconds; the live demo loops it).
 MAX_PUSH_START_S = 600.0
+#: numpy's float64 dtype (one object: ``is`` compares with it cheaply).
+FLOAT64 = np.dtype(np.float64)
 
 
 class Measurement(NamedTuple):
@@ -97,6 +99,9 @@ class PushProfile:
         d = np.asarray(self.direction, dtype=float)
         if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-9:
             raise InputError(f"push direction must be three finite numbers, not all zero; got {self.direction!r}")
+        unit = d / np.linalg.norm(d)
+        unit.setflags(write=False)
+        object.__setattr__(self, "_unit", unit)  # not a field: unit() runs every tick of a push
         if not (math.isfinite(self.peak_n) and 0.0 <= self.peak_n <= MAX_PUSH_N):
             raise InputError(f"push peak must be in [0, {MAX_PUSH_N:.0f}] N, got {self.peak_n}")
         if not (math.isfinite(self.start_s) and 0.0 <= self.start_s <= MAX_PUSH_START_S):
@@ -105,8 +110,9 @@ class PushProfile:
             raise InputError(f"push duration must be in [0.01, 600] s, got {self.duration_s}")
 
     def unit(self) -> np.ndarray:
-        d = np.asarray(self.direction, dtype=float)
-        return d / np.linalg.norm(d)
+        """The direction normalised (computed once; read-only)."""
+        unit: np.ndarray = self.__dict__["_unit"]
+        return unit
 
     def magnitude_n(self, t_s: float) -> float:
         s = (t_s - self.start_s) / self.duration_s
@@ -214,8 +220,11 @@ class Plant:
         Non-finite forces are refused; forces above MAX_PUSH_N are refused too (the caller clamps).
         """
         i = ARMS.index(check_arm(arm))
-        try:
-            fx, fy, fz = (float(v) for v in force_world_n)  # plain floats: this runs every tick of a push
+        try:  # plain floats: this runs every tick of a push (tolist is the fast way out of a float64 array)
+            if type(force_world_n) is np.ndarray and force_world_n.dtype is FLOAT64 and force_world_n.shape == (3,):
+                fx, fy, fz = force_world_n.tolist()
+            else:
+                fx, fy, fz = (float(v) for v in force_world_n)
         except (TypeError, ValueError):
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}") from None
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
@@ -224,7 +233,8 @@ class Plant:
         if norm > MAX_PUSH_N:
             raise InputError(f"push force {norm:.1f} N exceeds the {MAX_PUSH_N:.0f} N safety limit")
         if point_local_m is None:
-            self._push[i] = (fx, fy, fz, 0.0, 0.0, 0.0)
+            row = self._push[i]  # element by element: numpy converts a tuple assigned to a row slowly
+            row[0], row[1], row[2], row[3], row[4], row[5] = fx, fy, fz, 0.0, 0.0, 0.0
             point_on = False
         else:
             p = np.asarray(point_local_m, dtype=float)
@@ -369,7 +379,8 @@ class Plant:
             raise DivergenceError(f"simulation diverged at t = {d.time:.3f} s (MuJoCo warned: {self._warning_names()})")
         tau = self._tau_sensor.copy()
         self._tau_last = tau if self._ideal else self._sensed(tau)
-        return Measurement(d.time, self._q.copy(), self._qd.copy(), self._tau_last)
+        # tuple.__new__: the NamedTuple's own constructor is a Python function, a call more every tick
+        return tuple.__new__(Measurement, (d.time, self._q.copy(), self._qd.copy(), self._tau_last))
 
     def _warning_names(self) -> str:
         return ", ".join(mujoco.mjtWarning(i).name for i, n in enumerate(self._warning_counts) if n > 0)
