@@ -25,6 +25,7 @@ from numba import njit
 
 from app.errors import InputError
 from app.linalg import SIGMA_MIN, copy_into, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec
+from app.linalg import add_into as add_into  # re-exported for the law, as matTvec
 from app.linalg import matTvec as matTvec  # re-exported: the law imports its helpers from here
 from app.robot import ARMS, Robot
 
@@ -81,7 +82,13 @@ def absolute_position(p_1: Vec, p_2: Vec) -> Vec:
 @njit(cache=True)
 def absolute_rotation(R_1: Mat, R_2: Mat) -> Mat:
     """Eq. abs_rot: R_abs = R_1 R_k(theta_12 / 2), the half-way rotation from R_1 to R_2."""
-    return matmul(R_1, half_way_rotation(relative_rotation(R_1, R_2)))
+    return absolute_rotation_of_relative(R_1, relative_rotation(R_1, R_2))
+
+
+@njit(cache=True)
+def absolute_rotation_of_relative(R_1: Mat, R_rel: Mat) -> Mat:
+    """Eq. abs_rot from R_1 and the relative rotation R_rel = R_1^T R_2 (eq. rel_rot), when that is at hand."""
+    return matmul(R_1, half_way_rotation(R_rel))
 
 
 @njit(cache=True)
@@ -98,12 +105,13 @@ def relative_rotation(R_1: Mat, R_2: Mat) -> Mat:
 
 @njit(cache=True)
 def task_pose(tcp_1: TcpState, tcp_2: TcpState) -> TaskPose:
-    """The absolute and relative pose of two TCPs."""
+    """The absolute and relative pose of two TCPs (the relative rotation computed once, for both)."""
+    R_rel = relative_rotation(tcp_1.R, tcp_2.R)
     return TaskPose(
         absolute_position(tcp_1.p, tcp_2.p),
-        absolute_rotation(tcp_1.R, tcp_2.R),
+        absolute_rotation_of_relative(tcp_1.R, R_rel),
         relative_position(tcp_1.p, tcp_2.p),
-        relative_rotation(tcp_1.R, tcp_2.R),
+        R_rel,
         tcp_1.R,
     )
 

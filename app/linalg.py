@@ -2,7 +2,7 @@
 
     matmul, matvec, matTvec   products of small matrices as loops (no BLAS call per product)
     cross3                    the cross product of 3-vectors
-    copy_into                 dst[:] = src for vectors, without numba's slice assignment (see there)
+    copy_into, add_into       dst[:] = src and dst += src for vectors, without numba's slice assignment (see there)
     half_way_rotation         the principal square root of a rotation (half the angle)
     damped_pinv_solve         x = J^+ b, damped least squares near a singularity (SIGMA_MIN)
 
@@ -82,6 +82,15 @@ def copy_into(dst: Vec, src: Vec) -> None:
         raise ValueError("copy_into: the two vectors differ in length")
     for j in range(src.shape[0]):
         dst[j] = src[j]
+
+
+@njit(cache=True)
+def add_into(dst: Vec, src: Vec) -> None:
+    """dst += src for vectors of one length (dst a view into a bigger array, say), as a loop (see copy_into)."""
+    if dst.shape[0] != src.shape[0]:
+        raise ValueError("add_into: the two vectors differ in length")
+    for j in range(src.shape[0]):
+        dst[j] += src[j]
 
 
 @njit(cache=True)

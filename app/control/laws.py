@@ -37,6 +37,7 @@ from app.control.config import VFT_TRANSLATIONS
 from app.kinematics import (
     TaskTarget,
     TcpState,
+    add_into,
     copy_into,
     cross3,
     damped_pinv_solve,
@@ -184,7 +185,9 @@ def joint_impedance(
 @njit(cache=True)
 def rigid_body_torque(M: np.ndarray, nle: np.ndarray, qdd: np.ndarray) -> np.ndarray:
     """The robot's inverse dynamics M(q) qdd + nle(q, qd) [Nm]: rnea, which is linear in qdd."""
-    return matvec(M, qdd) + nle
+    tau = matvec(M, qdd)
+    tau += nle  # in place: one array less
+    return tau
 
 
 @njit(cache=True)
@@ -391,7 +394,10 @@ def expected_load_torque(
 def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
     """Clamp to the torque limits; also say whether any joint was clamped."""
     clamped = np.minimum(np.maximum(tau, -tau_max), tau_max)
-    return clamped, bool((clamped != tau).any())
+    changed = False
+    for j in range(tau.shape[0]):  # a loop: no array of the comparison
+        changed = changed or clamped[j] != tau[j]
+    return clamped, changed
 
 
 @njit(cache=True)
@@ -516,12 +522,8 @@ def control_tick(
     # measured motion (acceleration from filtered differences of qd), plus the load
     tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
     if par.expected_posture:
-        tau_expected += np.concatenate(
-            (
-                expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]),
-                expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]),
-            )
-        )
+        add_into(tau_expected[:n], expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]))
+        add_into(tau_expected[n:], expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]))
     else:
         tau_expected += ref.tau_rec[k]
     dtau = tau_expected - tau_measured
