@@ -37,6 +37,7 @@ from app.control.config import VFT_TRANSLATIONS
 from app.kinematics import (
     TaskTarget,
     TcpState,
+    add_into,
     copy_into,
     cross3,
     damped_pinv_solve,
@@ -127,8 +128,9 @@ class RigidBodyViews(NamedTuple):
     """pinocchio's results that the tick reads, as views into the Controller's pinocchio Data, which
     Controller.step_into refreshes before each tick (so passing them costs nothing per tick).
 
-    M (n_q, n_q): crba; nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
-    world [m] (3,) and (3, 3), from updateFramePlacement.
+    M (n_q, n_q): crba (the transpose view of pinocchio's column-major M, which is symmetric: C-ordered, as
+    the tick's products read it); nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
+    world [m] (3,) and (3, 3), which getFrameJacobian sets as it computes the frame's Jacobian.
     """
 
     M: np.ndarray
@@ -183,7 +185,9 @@ def joint_impedance(
 @njit(cache=True)
 def rigid_body_torque(M: np.ndarray, nle: np.ndarray, qdd: np.ndarray) -> np.ndarray:
     """The robot's inverse dynamics M(q) qdd + nle(q, qd) [Nm]: rnea, which is linear in qdd."""
-    return matvec(M, qdd) + nle
+    tau = matvec(M, qdd)
+    tau += nle  # in place: one array less
+    return tau
 
 
 @njit(cache=True)
@@ -390,7 +394,10 @@ def expected_load_torque(
 def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
     """Clamp to the torque limits; also say whether any joint was clamped."""
     clamped = np.minimum(np.maximum(tau, -tau_max), tau_max)
-    return clamped, bool((clamped != tau).any())
+    changed = False
+    for j in range(tau.shape[0]):  # a loop: no array of the comparison
+        changed = changed or clamped[j] != tau[j]
+    return clamped, changed
 
 
 @njit(cache=True)
@@ -486,8 +493,8 @@ def control_tick(
     rigid = ctx.rigid  # type: ignore[attr-defined]
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
-    # C-ordered copies (a few hundred numbers): the functions below then compile for the one layout the
-    # Python callers give them too, instead of once more for pinocchio's F-ordered arrays and their views
+    # C-ordered copies of the Jacobian blocks and rotations (M comes C-ordered: no copy): the functions below
+    # then compile for the one layout the Python callers give them too, not once more for pinocchio's F order
     M, nle = np.ascontiguousarray(rigid.M), rigid.nle
     J_1, J_2 = np.ascontiguousarray(J_1_full[:, :n]), np.ascontiguousarray(J_2_full[:, n:])
     tcp_1 = TcpState(rigid.p_1, np.ascontiguousarray(rigid.R_1), J_1)
@@ -515,12 +522,8 @@ def control_tick(
     # measured motion (acceleration from filtered differences of qd), plus the load
     tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
     if par.expected_posture:
-        tau_expected += np.concatenate(
-            (
-                expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]),
-                expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]),
-            )
-        )
+        add_into(tau_expected[:n], expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]))
+        add_into(tau_expected[n:], expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]))
     else:
         tau_expected += ref.tau_rec[k]
     dtau = tau_expected - tau_measured
