@@ -17,15 +17,25 @@ own, and no function is compiled by both parts. The CMP's learning, in the serve
 same kinematics and pseudo-inverse: it waits for them (:meth:`TickCompiler.wait_for_kinematics`) and
 loads them from the cache instead of compiling them a third time beside the two processes.
 
-On a machine whose cache is warm the processes only load the cached code and end within seconds.
+On a machine whose cache is warm the processes would only load the cached code, which still costs two
+interpreters and their imports (about 4 s of a start, and a core each): so the tick's part, once it has
+compiled, leaves a stamp beside numba's cache (:func:`warm_stamp`) naming this source tree, and a start
+that finds its stamp starts no process at all. Any change to a file of the package, to numba's version or
+to its cache folder changes the stamp's name; a stamp that lies (a cache deleted by hand but not its
+folder) costs only speed: the loop process then compiles what it misses itself.
 """
 
 from __future__ import annotations
 
+import hashlib
 import multiprocessing as mp
+import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -149,6 +159,40 @@ def compile_plant_terms() -> None:
     joint_over_limit(v, np.ones_like(v))
 
 
+#: The package's folder: its sources name the stamp, its __pycache__ holds it when NUMBA_CACHE_DIR is not set.
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def warm_stamp(redundant: bool) -> Path:
+    """The file whose presence says that numba's cache holds this source tree's live tick.
+
+    Its name hashes every file of the package (path, size, modification time), the Python, numpy and
+    numba versions, NUMBA_CACHE_DIR and the arm model; it lies in NUMBA_CACHE_DIR, else in the package's
+    __pycache__, where numba caches the law (deleting that folder deletes the stamp with the cache).
+    """
+    key = hashlib.sha256()
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        st = path.stat()
+        key.update(f"{path.relative_to(PACKAGE_DIR)}:{st.st_size}:{st.st_mtime_ns};".encode())
+    cache_dir = os.environ.get("NUMBA_CACHE_DIR", "")
+    versions = (sys.version, metadata.version("numpy"), metadata.version("numba"), cache_dir)
+    key.update(repr((versions, redundant)).encode())
+    folder = Path(cache_dir) if cache_dir else PACKAGE_DIR / "__pycache__"
+    return folder / f"bimanual-cmp-tick-{key.hexdigest()[:24]}.stamp"
+
+
+def leave_warm_stamp(redundant: bool) -> None:
+    """After a compilation that succeeded: the stamp, written whole (or not at all, e.g. a read-only folder)."""
+    stamp = warm_stamp(redundant)
+    try:
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        partial = stamp.with_suffix(f".{os.getpid()}.partial")
+        partial.write_text("numba's cache holds the live tick of this source tree (app.warmup)\n")
+        partial.replace(stamp)
+    except OSError:
+        pass  # the next start compiles again: only slower
+
+
 def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any) -> None:
     """One of TickCompiler's processes: ``part`` "solvers" (compile_solver_terms) or "tick" (the rest).
 
@@ -175,6 +219,7 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
 
     solver.wait(600.0)  # the stand-in reference needs the pseudo-inverse (build_reference)
     compile_live_tick(redundant, hold_then_wait)
+    leave_warm_stamp(redundant)  # every part is in the cache: the other's too (hold_then_wait waited for it)
 
 
 @dataclass
@@ -185,8 +230,14 @@ class TickCompiler:
     started_wall: float = field(default_factory=time.monotonic)
     _procs: tuple[Any, ...] = ()
     _events: tuple[Any, ...] = ()
+    #: whether start found the tick in the cache already (warm_stamp) and so started nothing
+    cached: bool = False
 
     def start(self) -> TickCompiler:
+        self.started_wall = time.monotonic()
+        if warm_stamp(self.redundant).exists():
+            self.cached = True
+            return self
         ctx = mp.get_context("spawn")  # no fork of a threaded server
         self._events = (ctx.Event(), ctx.Event(), ctx.Event())  # kinematics, solver, solver_done
         self._procs = tuple(
@@ -207,6 +258,8 @@ class TickCompiler:
     def wait_for_kinematics(self, timeout_s: float = 120.0) -> bool:
         """Wait until the task kinematics and the pseudo-inverse are in numba's cache (what the CMP's learning
         compiles otherwise), or until both processes ended; whether they are."""
+        if self.cached:
+            return True
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if all(event.is_set() for event in self._events[:2]):
@@ -218,6 +271,8 @@ class TickCompiler:
 
     def wait(self, timeout_s: float = 600.0) -> bool:
         """Wait until the compilation ended; whether it succeeded (if not, the loop compiles for itself)."""
+        if self.cached:
+            return True
         if not self._procs:
             return False
         deadline = time.monotonic() + timeout_s

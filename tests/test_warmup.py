@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 from serving import HANG_S, REPO
 
+from app import warmup
+
 #: Builds a live session on the stored CMP of a data folder (argv[1]) and warms it up (its first ticks,
 #: playing and held). With argv[2] == "after-warm-up" it first runs app.warmup's compile_live_tick and
 #: prints every version of our functions the session then added (compiled or loaded from the cache);
@@ -124,3 +126,42 @@ def test_the_warm_up_parts_build_only_versions_the_tick_uses() -> None:
     new = json.loads(out.stdout.strip().splitlines()[-1])
     learning = ["app.kinematics", "desired_task_velocity"]  # the CMP learning's (solve_ik_trajectory), not the tick's
     assert [v[:2] for v in new] == [learning], f"the parts built versions the tick does not use: {new}"
+
+
+def test_a_stamp_names_the_source_tree_the_arms_and_the_cache_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    package = tmp_path / "package"
+    (package / "sub").mkdir(parents=True)
+    (package / "a.py").write_text("x = 1\n")
+    (package / "sub" / "b.py").write_text("y = 2\n")
+    monkeypatch.setattr(warmup, "PACKAGE_DIR", package)
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    first = warmup.warm_stamp(False)
+    assert first.parent == package / "__pycache__"  # beside numba's own cache of the package
+    assert warmup.warm_stamp(False) == first
+    assert warmup.warm_stamp(True) != first  # the 7-joint arms compile other versions
+    (package / "sub" / "b.py").write_text("y = 22\n")  # any source changed
+    assert warmup.warm_stamp(False) != first
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    assert warmup.warm_stamp(False).parent == tmp_path / "cache"
+
+
+def test_a_start_that_finds_its_stamp_starts_no_process_and_one_without_compiles(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "cache"))
+    warmup.leave_warm_stamp(False)
+    assert warmup.warm_stamp(False).exists()
+    cached = warmup.TickCompiler(redundant=False).start()
+    assert cached.cached and cached._procs == () and not cached.running
+    assert cached.wait_for_kinematics(0.0) and cached.wait(0.0)
+    compiling = warmup.TickCompiler(redundant=True).start()  # no stamp for these arms: the two processes
+    try:
+        assert not compiling.cached and len(compiling._procs) == 2
+    finally:
+        compiling.stop()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "a-file" / "cache"))
+    (tmp_path / "a-file").write_text("")
+    warmup.leave_warm_stamp(False)  # a folder that cannot be made: no stamp, and no error
+    assert not warmup.warm_stamp(False).exists()

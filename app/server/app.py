@@ -228,9 +228,15 @@ class ServeOptions:
 
 
 def start_compiler(redundant: bool) -> TickCompiler:
-    """Start compiling the live tick in the background (app.warmup), and say so."""
-    print("compiling the control law in the background (two processes; numba caches it for the next start)", flush=True)
-    return TickCompiler(redundant).start()
+    """Start compiling the live tick in the background (app.warmup), unless an earlier start left it in
+    numba's cache, and say which."""
+    compiler = TickCompiler(redundant).start()
+    if compiler.cached:
+        print("the control law is in numba's cache (compiled on an earlier start)", flush=True)
+    else:
+        print("compiling the control law in the background (two processes; numba caches it for the next start)",
+              flush=True)  # fmt: skip
+    return compiler
 
 
 def resolve_token(host: str, given: str | None) -> str | None:
