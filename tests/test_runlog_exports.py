@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from inprocess import tick_until_answered
 from serving import HANG_S
 
 from app.control import VARIANTS
@@ -61,7 +62,11 @@ def recorded(robot: Robot, short_cmp: Any, tmp_path_factory: pytest.TempPathFact
         for _ in range(ticks):
             session.tick()
 
-    run(SetSwitches(VARIANTS["rec"]), StartRecording(DECIMATION, "exports test"), ticks=200)
+    run(SetSwitches(VARIANTS["rec"]), ticks=1)
+    # the run log's files are opened off the loop thread: the run starts when the loop answers, which a
+    # loaded machine delays past any fixed number of hand-driven ticks (its first row then came later)
+    tick_until_answered(session, session.submit(StartRecording(DECIMATION, "exports test")))
+    run(ticks=200)
     run(SetSwitches(VARIANTS["biman"]), ticks=150)
     run(SetHandleForce("test", "left", DRAG_N), ticks=250)
     run(SetHandleForce("test", "left", None), ticks=100)
