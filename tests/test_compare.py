@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from inprocess import tick_until_answered
 
 from app.cli import main as cli_main
 from app.control import ControllerConfig
@@ -245,10 +246,7 @@ def test_a_switch_of_rigs_carries_the_commands_the_old_loop_had_not_applied(  # 
 
 def test_a_compare_recording_holds_every_rig_in_prefixed_columns(session: LiveSession) -> None:
     seq = session.submit(StartRecording(1, "compare"))
-    deadline = time.monotonic() + 10.0
-    while session.result(seq) is None and time.monotonic() < deadline:  # the opener thread makes the files
-        session.tick()
-        time.sleep(0.001)
+    tick_until_answered(session, seq)  # the opener thread makes the files
     result = session.result(seq)
     assert result is not None and result.ok and result.run_id is not None
     session.submit(ScriptedPush(PushProfile("left", (0.0, 1.0, 0.0), 25.0, start_s=0.0, duration_s=0.2)))

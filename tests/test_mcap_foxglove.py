@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from inprocess import tick_until_answered
 from serving import HANG_S
 
 from app.control import VARIANTS
@@ -35,7 +36,8 @@ def table(robot: Robot, short_cmp: Any, tmp_path_factory: pytest.TempPathFactory
     store = RunStore(tmp_path_factory.mktemp("runs"))
     session = LiveSession(robot, short_cmp[0], store)
     session.submit(SetSwitches(VARIANTS["rec"]))
-    session.submit(StartRecording(DECIMATION, "foxglove test"))
+    # the run starts when the loop answers (its files open off the loop thread; a loaded machine takes longer)
+    tick_until_answered(session, session.submit(StartRecording(DECIMATION, "foxglove test")))
     for _ in range(150):
         session.tick()
     session.submit(SetSwitches(VARIANTS["entire"]))
