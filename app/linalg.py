@@ -4,6 +4,7 @@
     cross3                    the cross product of 3-vectors
     copy_into, add_into       dst[:] = src and dst += src for vectors, without numba's slice assignment (see there)
     half_way_rotation         the principal square root of a rotation (half the angle)
+    lu_solve                  x = A^-1 b for a small square A, Gaussian elimination as a loop
     damped_pinv_solve         x = J^+ b, damped least squares near a singularity (SIGMA_MIN)
 
 Nothing here knows about robots or tasks; app.kinematics builds the paper's task math on it.
@@ -126,13 +127,55 @@ def half_way_rotation(R: Mat) -> Mat:
 
 
 @njit(cache=True)
+def lu_solve(A: Mat, b: Vec) -> Vec:
+    """x = A^-1 b for a small square A: Gaussian elimination with partial pivoting, as compiled loops.
+
+    The law solves two 6x6 systems a tick. Through numba's np.linalg.solve each one copies A and b into
+    Fortran order, allocates a pivot array, scans both for non-finite values and calls LAPACK's dgesv,
+    whose small-matrix path costs more than the elimination (about 2 us of a 36 us tick, measured with
+    ``bench``); the wrapper is also seconds of a cold compile. A pivot that is exactly zero (a singular A)
+    gives x = inf, which damped_pinv_solve's bound test sends to its SVD path, as LAPACK's error did.
+    Non-finite entries give a non-finite x, which that test sends there too.
+    """
+    n = A.shape[0]
+    LU = np.empty((n, n))
+    x = np.empty(n)
+    for i in range(n):
+        x[i] = b[i]
+        for j in range(n):
+            LU[i, j] = A[i, j]
+    for k in range(n):
+        pivot, best = k, abs(LU[k, k])
+        for i in range(k + 1, n):
+            if abs(LU[i, k]) > best:
+                pivot, best = i, abs(LU[i, k])
+        if best == 0.0:
+            return np.full(n, np.inf)
+        if pivot != k:
+            for j in range(n):
+                LU[k, j], LU[pivot, j] = LU[pivot, j], LU[k, j]
+            x[k], x[pivot] = x[pivot], x[k]
+        for i in range(k + 1, n):
+            f = LU[i, k] / LU[k, k]
+            for j in range(k + 1, n):
+                LU[i, j] -= f * LU[k, j]
+            x[i] -= f * x[k]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, n):
+            acc -= LU[i, j] * x[j]
+        x[i] = acc / LU[i, i]
+    return x
+
+
+@njit(cache=True)
 def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     """x = J^+ b with damped least squares near singularities.
 
     The damping lambda^2 grows smoothly from 0 as the smallest singular value of J falls below
     ``sigma_min`` (Nakamura-Hanafusa / Chiaverini style), so away from singularities this is the exact
     Moore-Penrose pseudo-inverse (for a square J, the inverse). A square J is first tried with an LU
-    solve (cheap); since |x| <= |b| / sigma_min(J), a result larger than |b| / sigma_min means J may be
+    solve (lu_solve, cheap); since |x| <= |b| / sigma_min(J), a result larger than |b| / sigma_min means J may be
     near-singular, and the SVD path decides.
 
     Args:
@@ -145,10 +188,7 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     """
     b = np.ascontiguousarray(b)  # for U.T @ b; np.linalg reads J in any layout (it copies it for LAPACK)
     if J.shape[0] == J.shape[1]:
-        try:
-            x = np.linalg.solve(J, b)
-        except Exception:
-            x = np.full(J.shape[1], np.inf)
+        x = lu_solve(J, b)
         if sigma_min * sigma_min * (x @ x) <= b @ b:  # NaN fails this test too
             return x
     U, s, Vt = np.linalg.svd(J, full_matrices=False)

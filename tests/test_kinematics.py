@@ -159,6 +159,26 @@ def test_the_half_way_rotation_is_pinocchios_exp_of_half_the_log(rng: np.random.
     np.testing.assert_allclose(R_1.T @ half @ R_1.T @ half, R_1.T @ R_2, atol=1e-9)  # (R_1^T R_abs)^2 = R_2^1
 
 
+def test_the_compiled_lu_solve_equals_lapacks(rng: np.random.Generator) -> None:
+    from app.linalg import lu_solve
+
+    for n in (1, 3, 6, 7, 12):
+        for _ in range(20):
+            A, b = rng.normal(size=(n, n)), rng.normal(size=n)
+            x = np.linalg.solve(A, b)
+            tol = 1e-13 * np.linalg.cond(A) * np.linalg.norm(x)
+            assert np.linalg.norm(lu_solve(A, b) - x) <= tol
+            assert np.linalg.norm(lu_solve(np.asfortranarray(A), b) - x) <= tol  # any layout, same result
+    P = np.eye(6)[[1, 0, 3, 2, 5, 4]] * 3.0  # zeros on the diagonal: only pivoting solves it
+    np.testing.assert_allclose(lu_solve(P, np.arange(6.0)), np.linalg.solve(P, np.arange(6.0)), rtol=1e-15)
+    S = rng.normal(size=(6, 6))
+    S[:, 5] = 0.0  # exactly singular: inf, which damped_pinv_solve's bound test sends to its SVD
+    assert np.isinf(lu_solve(S, np.ones(6))).all()
+    N = rng.normal(size=(6, 6))
+    N[2, 3] = np.nan
+    assert not np.isfinite(lu_solve(N, np.ones(6))).all()
+
+
 @pytest.mark.slow
 def test_the_damped_solve_is_exact_when_regular_and_bounded_when_singular(rng: np.random.Generator) -> None:
     from app.linalg import damped_pinv_solve
