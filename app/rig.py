@@ -186,6 +186,7 @@ class ForceInputs:
         self._scripted_on = False
         self._general = False  # whether the last tick set drag forces (the general case of apply)
         self._flange_on = [False] * len(ARMS)  # per arm: whether the last general tick set a flange force
+        self._points_on = False  # whether the last general tick set spring forces at link points
         self._packed_ids: tuple[int, ...] | None = None  # the springs _packed was packed from (their ids)
         self._packed: PackedSprings | None = None
         m = robot.mj_model
@@ -247,6 +248,7 @@ class ForceInputs:
                 self._on = False
                 self._general = False
                 self._flange_on = [False] * len(ARMS)
+                self._points_on = False
             return
         self._on = True
         if not (self.constant or self.springs):  # a scripted push alone (every tick of an offline push)
@@ -254,6 +256,7 @@ class ForceInputs:
                 plant.clear_pushes()
                 self._general = False
                 self._flange_on = [False] * len(ARMS)
+                self._points_on = False
                 self._scripted_on = True  # and set the push again at once
             self._apply_scripted(plant, t_s)
             return
@@ -281,15 +284,17 @@ class ForceInputs:
             MAX_HANDLE_FORCE_N * CLAMP_MARGIN,
             MAX_PUSH_N * CLAMP_MARGIN,
         )
-        for i, arm in enumerate(ARMS):
-            on = bool(flange[i].any())
+        for i, (arm, row) in enumerate(zip(ARMS, flange.tolist(), strict=True)):
+            on = row != [0.0, 0.0, 0.0]  # (on Python floats: numpy's any() is dearer for three numbers)
             if on or self._flange_on[i]:  # an arm with no flange force and none left over: no call
                 plant.set_push(arm, flange[i])
                 self._flange_on[i] = on
-        plant.set_point_forces(k.body_ids, forces, points)
-        keys = list(self.springs)
-        self.spring_forces = dict(zip(keys, forces, strict=True))
-        self.spring_points = dict(zip(keys, points, strict=True))
+        if self.springs or self._points_on:  # no spring now nor at the last tick (a follower rig): no call
+            plant.set_point_forces(k.body_ids, forces, points)
+            self._points_on = bool(self.springs)
+            keys = list(self.springs)
+            self.spring_forces = dict(zip(keys, forces, strict=True))
+            self.spring_points = dict(zip(keys, points, strict=True))
 
     def _packed_springs(self) -> PackedSprings:
         """The springs as spring_forces_n's arrays, packed again only when a spring changed."""

@@ -165,6 +165,8 @@ class Plant:
             for b in (robot.flange_body_id[a] for a in ARMS)
         )
         self._tcp_ids = np.array([robot.tcp_site_id[a] for a in ARMS])
+        self._xfrc_applied, self._xipos = d.xfrc_applied, d.xipos  # (MjData's attributes build a view per access)
+        self._flange_bodies = frozenset(robot.flange_body_id.values())
         self._warning_counts = d.warning.number
         self._warned = b""
         # per arm: the push force [N] (world) and its point [m] (flange frame)
@@ -221,7 +223,7 @@ class Plant:
         """
         i = ARMS.index(check_arm(arm))
         try:  # plain floats: this runs every tick of a push (tolist is the fast way out of a float64 array)
-            if type(force_world_n) is np.ndarray and force_world_n.dtype is FLOAT64 and force_world_n.shape == (3,):
+            if type(force_world_n) is np.ndarray and force_world_n.dtype == FLOAT64 and force_world_n.shape == (3,):
                 fx, fy, fz = force_world_n.tolist()
             else:
                 fx, fy, fz = (float(v) for v in force_world_n)
@@ -255,10 +257,13 @@ class Plant:
         f = np.array(forces_world_n, dtype=float).reshape(-1, 3)  # copies: the plant keeps them
         p = np.array(points_world_m, dtype=float).reshape(-1, 3)
         bodies = [int(b) for b in body_ids]
-        if len(f) != len(bodies) or len(p) != len(bodies) or not (np.isfinite(f).all() and np.isfinite(p).all()):
+        if len(f) != len(bodies) or len(p) != len(bodies):
             raise InputError("point forces need one finite force and one finite point per body")
         per_arm = [0.0] * len(ARMS)
-        for b, (fx, fy, fz) in zip(bodies, f.tolist(), strict=True):
+        for b, (fx, fy, fz), point in zip(bodies, f.tolist(), p.tolist(), strict=True):
+            # on Python floats (this runs every tick of a drag: numpy's isfinite and all cost more for a few rows)
+            if not all(map(math.isfinite, (fx, fy, fz, *point))):
+                raise InputError("point forces need one finite force and one finite point per body")
             if b not in self._body_arm:
                 raise InputError(f"body {b} is not a link of either arm")
             per_arm[self._body_arm[b]] += math.sqrt(fx * fx + fy * fy + fz * fz)
@@ -348,14 +353,13 @@ class Plant:
             self._apply_point_forces()
 
     def _apply_point_forces(self) -> None:
-        d, wrench = self.data, np.zeros(6)
-        flanges = set(self.robot.flange_body_id.values())
+        xfrc_applied, xipos, wrench = self._xfrc_applied, self._xipos, np.zeros(6)
         for b in self._pointed:  # rows the point forces of the last step wrote (flange rows were rewritten)
-            if b not in flanges:
-                d.xfrc_applied[b] = 0.0
+            if b not in self._flange_bodies:
+                xfrc_applied[b] = 0.0
         for b, f, p in zip(self._point_bodies, self._point_forces, self._point_points, strict=True):
-            push_wrench(f, p, d.xipos[b], wrench)
-            d.xfrc_applied[b] += wrench
+            push_wrench(f, p, xipos[b], wrench)
+            xfrc_applied[b] += wrench
         self._pointed = list(self._point_bodies)
 
     # -- stepping ----------------------------------------------------------------------------------

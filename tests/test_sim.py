@@ -145,3 +145,30 @@ def test_bad_pushes_are_refused_and_divergence_is_caught(robot: Robot) -> None:
         plant.step(np.full(robot.n_q, np.nan))
     meas = plant.reset()
     np.testing.assert_allclose(meas.q, robot.q_home)
+
+
+def test_bad_point_forces_are_refused_and_a_good_one_acts_on_its_arm(robot: Robot) -> None:
+    """set_point_forces checks each force and point on Python floats: every way of a bad row is refused,
+    nothing of a refused call is applied, and a good force shows in push_force_n and in xfrc_applied."""
+    plant = Plant(robot)
+    body = robot.mj_model.body("left/link4").id
+    good_f, good_p = np.array([[0.0, 3.0, 0.0]]), np.array([[0.5, 0.0, 0.8]])
+    for f, p in (
+        ([[np.nan, 0.0, 0.0]], good_p),
+        ([[0.0, np.inf, 0.0]], good_p),
+        (good_f, [[0.5, np.nan, 0.8]]),
+        (good_f, [[0.5, 0.0, -np.inf]]),
+        (good_f, np.zeros((2, 3))),  # one point too many
+    ):
+        with pytest.raises(InputError, match="finite"):
+            plant.set_point_forces([body], np.asarray(f), np.asarray(p))
+    with pytest.raises(InputError, match="not a link"):
+        plant.set_point_forces([0], good_f, good_p)  # the world body
+    with pytest.raises(InputError, match="sum"):
+        plant.set_point_forces([body, body], np.array([[0.0, 150.0, 0.0], [0.0, 150.0, 0.0]]), np.tile(good_p, (2, 1)))
+    assert not plant.push_force_n("left").any()
+    plant.set_point_forces([body], good_f, good_p)
+    np.testing.assert_array_equal(plant.push_force_n("left"), good_f[0])
+    assert not plant.push_force_n("right").any()
+    plant.step(plant.data.qfrc_bias[robot.dof_ids].copy())
+    np.testing.assert_array_equal(plant.data.xfrc_applied[body, :3], good_f[0])
