@@ -3,6 +3,8 @@ scene's metrics panel failed with KeyError 'rate_hz' in that moment after a (re)
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from app.server.pacing import GIL_SWITCH_INTERVAL_S, SUMMARY_KEYS, LoopStats
 from app.server.remote import _Stats
 
@@ -45,3 +47,36 @@ def test_a_summary_read_while_the_loop_appends_never_sees_a_deque_change_under_i
         thread.join()
         sys.setswitchinterval(interval)
     assert stats.ticks > 5000  # the deques were full and turning over while they were read
+
+
+def test_the_tick_s_cpu_time_counts_its_work_but_not_its_waits() -> None:
+    """tick_cpu_p50_us is the thread's CPU time (bench --server's live_tick_us_per_rig): a tick that waits
+    2 ms (as one waits for the interpreter or the processor) costs wall time but hardly any CPU time; one
+    that computes for 2 ms of CPU costs at least that."""
+    import threading
+    import time
+
+    from app.server.pacing import CPU_SAMPLE_EVERY_TICKS, run_paced
+
+    def measure(tick: Callable[[], None]) -> dict[str, float]:
+        stats, stop = LoopStats(), threading.Event()
+
+        def counted() -> None:
+            tick()
+            if stats.ticks + 1 >= 5 * CPU_SAMPLE_EVERY_TICKS:
+                stop.set()
+
+        run_paced(counted, 0.001, stop, stats)
+        assert len(stats.tick_cpu_s) == 5  # one in every CPU_SAMPLE_EVERY_TICKS ticks
+        return stats.summary()
+
+    waiting = measure(lambda: time.sleep(0.002))
+    assert waiting["tick_p50_us"] >= 2000.0 and waiting["tick_cpu_p50_us"] < 0.5 * waiting["tick_p50_us"]
+
+    def compute() -> None:
+        end = time.thread_time() + 0.002
+        while time.thread_time() < end:
+            pass
+
+    busy = measure(compute)
+    assert 2000.0 <= busy["tick_cpu_p50_us"] <= busy["tick_p50_us"] + 50.0

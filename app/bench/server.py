@@ -420,6 +420,7 @@ async def _measure_abuse(port: int, pid: int, rate_hz: float, seconds: float) ->
         "lag_p50_ms": float(np.median([s["lag_p50_ms"] for s in timed])),
         "lag_p99_ms": float(max(s["lag_p99_ms"] for s in timed)),
         "tick_p50_us": float(np.median([s["tick_p50_us"] for s in timed])),
+        "tick_cpu_p50_us": float(np.median([s["tick_cpu_p50_us"] for s in timed])),
         "overruns": float(timed[-1]["overruns"] - timed[0]["overruns"]),
         "samples": len(samples),
         "health_true_samples": sum(bool(s.get("ready")) for s in samples),
@@ -491,6 +492,7 @@ async def _measure(port: int, clients: int, rate_hz: float, seconds: float, brow
         "lag_p50_ms": float(np.median([s["lag_p50_ms"] for s in samples])),
         "lag_p99_ms": float(max(s["lag_p99_ms"] for s in samples)),
         "tick_p50_us": float(np.median([s["tick_p50_us"] for s in samples])),
+        "tick_cpu_p50_us": float(np.median([s["tick_cpu_p50_us"] for s in samples])),
         "overruns": float(samples[-1]["overruns"] - samples[0]["overruns"]),
         "scene_msgs_per_s_per_client": float(np.mean([c[0] for c in counts]) / seconds),
         "api_requests": len(latencies),
@@ -520,8 +522,10 @@ def run_server_bench(
     ``abuse``: the issue-17 scenario instead of the plain load (see the module docstring); clients and
     browsers are then its own. ``compare``: rigs in the loop (``serve --compare``, bench_variants; 1: one
     rig). Either way the result has the offline ``tick_us`` (app.bench.tick, the same run, after the
-    server stopped) beside the live loop's figures; ``live_tick_us_per_rig`` is the loop's own median
-    tick divided by the rigs, and ``load_avg_1m`` says how busy the machine was.
+    server stopped) beside the live loop's figures; ``live_tick_us_per_rig`` is the loop's own cost, its
+    median tick's CPU time in the loop's thread, divided by the rigs (``live_tick_wall_us_per_rig``: the same
+    from the wall clock, which counts the waits for the interpreter and the processor that other threads and
+    processes cause), and ``load_avg_1m`` says how busy the machine was.
     """
     if not (
         1 <= clients <= MAX_CLIENTS
@@ -578,12 +582,13 @@ def run_server_bench(
     from app.bench.tick import run_bench
 
     offline = run_bench(ticks=2000, folder=folder)
-    per_rig = result["tick_p50_us"] / compare
+    per_rig = result["tick_cpu_p50_us"] / compare  # the loop's own cost: its thread's CPU time
     result.setdefault("rate_hz", result.get("control_rate_hz"))
     return {"tick_us": offline["tick_us"], **result} | {
         "rigs": compare,
         "variants": list(variants),
         "live_tick_us_per_rig": per_rig,
+        "live_tick_wall_us_per_rig": result["tick_p50_us"] / compare,
         "live_to_offline_tick": per_rig / offline["tick_us"],
         "load_avg_1m": load_avg,
     }

@@ -28,9 +28,14 @@ MAX_LAG_S = 0.25
 #: How often LoopStats.summary() computes its percentiles again [ticks]: it is read at every publication
 #: (60 Hz), and sorting its 5000 samples each time took a share of the loop process worth saving.
 PERCENTILES_EVERY_TICKS = 100
+#: Every this many ticks the loop also times a tick's CPU time in its own thread (time.thread_time, a
+#: system call of about 1 us, too dear for every tick): the tick's own cost, without the time the
+#: thread waited for the interpreter or the processor, which the wall-clock figures include.
+CPU_SAMPLE_EVERY_TICKS = 10
 #: The keys of LoopStats.summary(), read by the API's LoopSummary and the scene's metrics panel.
 SUMMARY_KEYS = (
-    "rate_hz", "lag_p50_ms", "lag_p99_ms", "tick_p50_us", "tick_p99_us", "overruns", "ticks", "last_tick_monotonic",
+    "rate_hz", "lag_p50_ms", "lag_p99_ms", "tick_p50_us", "tick_p99_us", "tick_cpu_p50_us", "overruns", "ticks",
+    "last_tick_monotonic",
 )
 
 
@@ -42,6 +47,7 @@ class LoopStats:
     beat: TickBeat = field(default_factory=TickBeat)
     lag_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
     tick_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=5000))
+    tick_cpu_s: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=500))
     overruns: int = 0
     rate_window: collections.deque[float] = field(default_factory=lambda: collections.deque(maxlen=2001))
     _percentiles: dict[str, float] = field(default_factory=dict, repr=False)
@@ -61,11 +67,13 @@ class LoopStats:
             tick_us = np.array(self.tick_s.copy()) * 1e6 if self.tick_s else np.zeros(1)
             lag_p50, lag_p99 = np.percentile(lag_ms, (50, 99))
             tick_p50, tick_p99 = np.percentile(tick_us, (50, 99))
+            cpu_us = np.array(self.tick_cpu_s.copy()) * 1e6 if self.tick_cpu_s else np.zeros(1)
             self._percentiles = {
                 "lag_p50_ms": float(lag_p50),
                 "lag_p99_ms": float(lag_p99),
                 "tick_p50_us": float(tick_p50),
                 "tick_p99_us": float(tick_p99),
+                "tick_cpu_p50_us": float(np.median(cpu_us)),
             }
             self._percentiles_at = self.ticks
         w = self.rate_window.copy()
@@ -94,9 +102,13 @@ def run_paced(tick: Callable[[], None], dt_s: float, stop: threading.Event, stat
             stats.overruns += 1
             anchor, k = now, 0
             lag = 0.0
+        sample_cpu = k % CPU_SAMPLE_EVERY_TICKS == 0
+        cpu0 = time.thread_time() if sample_cpu else 0.0
         t0 = time.perf_counter()
         tick()
         stats.tick_s.append(time.perf_counter() - t0)
+        if sample_cpu:
+            stats.tick_cpu_s.append(time.thread_time() - cpu0)
         stats.lag_s.append(lag)
         stats.rate_window.append(now)
         stats.ticks += 1

@@ -239,8 +239,11 @@ class LoopSummary(BaseModel):
     rate_hz: float
     lag_p50_ms: float
     lag_p99_ms: float
-    tick_p50_us: float
+    tick_p50_us: float = Field(description="the median tick's wall time [us], waits for the processor included")
     tick_p99_us: float
+    tick_cpu_p50_us: float = Field(
+        0.0, description="the median tick's CPU time in the loop's thread [us]: its own cost (every 10th tick timed)"
+    )
     overruns: float
     ticks: float
 
