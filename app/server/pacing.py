@@ -30,8 +30,10 @@ MAX_LAG_S = 0.25
 PERCENTILES_EVERY_TICKS = 100
 #: Every this many ticks the loop also times a tick's CPU time in its own thread (time.thread_time, a
 #: system call of about 1 us, too dear for every tick): the tick's own cost, without the time the
-#: thread waited for the interpreter or the processor, which the wall-clock figures include.
-CPU_SAMPLE_EVERY_TICKS = 10
+#: thread waited for the interpreter or the processor, which the wall-clock figures include. A prime:
+#: the samples fall on every phase of the session's periodic work (its history takes every 20th tick, its
+#: snapshots every 16th).
+CPU_SAMPLE_EVERY_TICKS = 7
 #: The keys of LoopStats.summary(), read by the API's LoopSummary and the scene's metrics panel.
 SUMMARY_KEYS = (
     "rate_hz", "lag_p50_ms", "lag_p99_ms", "tick_p50_us", "tick_p99_us", "tick_cpu_p50_us", "overruns", "ticks",

@@ -242,7 +242,7 @@ class LoopSummary(BaseModel):
     tick_p50_us: float = Field(description="the median tick's wall time [us], waits for the processor included")
     tick_p99_us: float
     tick_cpu_p50_us: float = Field(
-        0.0, description="the median tick's CPU time in the loop's thread [us]: its own cost (every 10th tick timed)"
+        0.0, description="the median tick's CPU time in the loop's thread [us]: its own cost (every 7th tick timed)"
     )
     overruns: float
     ticks: float
