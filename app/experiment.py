@@ -26,7 +26,7 @@ from app.errors import DivergenceError
 from app.kinematics import hand_distance_error_m
 from app.rig import Rig, SafetyPolicy, control_decimation
 from app.robot import ARMS, Robot
-from app.sim import PushProfile, SensorConfig, strided_view
+from app.sim import PushProfile, SensorConfig
 
 __all__ = ["Episode", "control_decimation", "metrics", "run_episode", "run_experiment"]
 
@@ -75,7 +75,7 @@ def run_episode(
     t, q = np.empty(n), np.empty((n, nq))
     tcp = np.zeros((n, 2, 3))
     magnitude = np.zeros(n)
-    tcp_now = strided_view(plant.data.site_xpos, [robot.tcp_site_id[a] for a in ARMS], "TCP sites")  # (2, 3)
+    tcp_now = plant.tcp_now_m
     arm = push.arm if push is not None else "left"
     unit = push.unit() if push is not None else np.zeros(3)
     if push is not None:

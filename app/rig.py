@@ -261,35 +261,43 @@ class ForceInputs:
             self._apply_scripted(plant, t_s)
             return
         self._general = True
-        flange = np.zeros((len(ARMS), 3))
+        # the flange forces on Python floats, and spring_forces_n only where it has something to do:
+        # springs to place and clamp, or flange forces beyond the limit to scale (a compare follower
+        # feels the main rig's drag as constant flange forces, every tick)
+        flange = [[0.0, 0.0, 0.0] for _ in ARMS]
         for (_, arm), f in self.constant.items():
-            flange[ARMS.index(arm)] += f
+            row, (fx, fy, fz) = flange[ARMS.index(arm)], f.tolist()
+            row[0], row[1], row[2] = row[0] + fx, row[1] + fy, row[2] + fz
         scripted = self.scripted
         if scripted is not None:
             push, start = scripted
-            flange[ARMS.index(push.arm)] += push.unit() * push.magnitude_n(t_s - start)
+            m = push.magnitude_n(t_s - start)
+            row, (ux, uy, uz) = flange[ARMS.index(push.arm)], push.unit().tolist()
+            row[0], row[1], row[2] = row[0] + ux * m, row[1] + uy * m, row[2] + uz * m
             if t_s - start > push.start_s + push.duration_s:
                 self.scripted = None
-        k = self._packed_springs()
-        d = plant.data
-        forces, points, flange = spring_forces_n(
-            d.xpos,
-            d.xmat,
-            k.body_ids,
-            k.points_body_m,
-            k.targets_world_m,
-            k.stiffness_n_per_m,
-            k.spring_arm,
-            flange,
-            MAX_HANDLE_FORCE_N * CLAMP_MARGIN,
-            MAX_PUSH_N * CLAMP_MARGIN,
-        )
-        for i, (arm, row) in enumerate(zip(ARMS, flange.tolist(), strict=True)):
-            on = row != [0.0, 0.0, 0.0]  # (on Python floats: numpy's any() is dearer for three numbers)
+        arm_limit = MAX_PUSH_N * CLAMP_MARGIN
+        if self.springs or self._points_on or any(math.hypot(*row) > arm_limit for row in flange):
+            k = self._packed_springs()
+            forces, points, scaled = spring_forces_n(
+                plant.body_xpos,
+                plant.body_xmat,
+                k.body_ids,
+                k.points_body_m,
+                k.targets_world_m,
+                k.stiffness_n_per_m,
+                k.spring_arm,
+                np.array(flange),
+                MAX_HANDLE_FORCE_N * CLAMP_MARGIN,
+                arm_limit,
+            )
+            flange = scaled.tolist()
+        for i, (arm, row) in enumerate(zip(ARMS, flange, strict=True)):
+            on = row != [0.0, 0.0, 0.0]
             if on or self._flange_on[i]:  # an arm with no flange force and none left over: no call
-                plant.set_push(arm, flange[i])
+                plant.set_push(arm, row)  # first: set_point_forces checks each arm's sum with it
                 self._flange_on[i] = on
-        if self.springs or self._points_on:  # no spring now nor at the last tick (a follower rig): no call
+        if self.springs or self._points_on:  # (no spring now nor at the last tick: no call)
             plant.set_point_forces(k.body_ids, forces, points)
             self._points_on = bool(self.springs)
             keys = list(self.springs)

@@ -165,7 +165,11 @@ class Plant:
             for b in (robot.flange_body_id[a] for a in ARMS)
         )
         self._tcp_ids = np.array([robot.tcp_site_id[a] for a in ARMS])
+        #: the TCPs' positions [m] (2, 3), ARMS order: a view into MjData, which each step overwrites
+        self.tcp_now_m = strided_view(d.site_xpos, self._tcp_ids, "TCP sites")
         self._xfrc_applied, self._xipos = d.xfrc_applied, d.xipos  # (MjData's attributes build a view per access)
+        #: MjData's body placements, xpos (nbody, 3) [m] and xmat (nbody, 9), as views (read-only by convention)
+        self.body_xpos, self.body_xmat = d.xpos, d.xmat
         self._flange_bodies = frozenset(robot.flange_body_id.values())
         self._warning_counts = d.warning.number
         self._warned = b""
@@ -216,7 +220,9 @@ class Plant:
         return Measurement(self.data.time, self._q.copy(), self._qd.copy(), self._tau_last.copy())
 
     # -- pushes ------------------------------------------------------------------------------------
-    def set_push(self, arm: str, force_world_n: np.ndarray, point_local_m: np.ndarray | None = None) -> None:
+    def set_push(
+        self, arm: str, force_world_n: np.ndarray | Sequence[float], point_local_m: np.ndarray | None = None
+    ) -> None:
         """Apply a force [N] (world frame) to an arm at a point given in its flange frame [m] (TCP: 0).
 
         Non-finite forces are refused; forces above MAX_PUSH_N are refused too (the caller clamps).
@@ -225,6 +231,8 @@ class Plant:
         try:  # plain floats: this runs every tick of a push (tolist is the fast way out of a float64 array)
             if type(force_world_n) is np.ndarray and force_world_n.dtype == FLOAT64 and force_world_n.shape == (3,):
                 fx, fy, fz = force_world_n.tolist()
+            elif type(force_world_n) is list and len(force_world_n) == 3:  # (a rig's flange rows)
+                fx, fy, fz = float(force_world_n[0]), float(force_world_n[1]), float(force_world_n[2])
             else:
                 fx, fy, fz = (float(v) for v in force_world_n)
         except (TypeError, ValueError):
@@ -319,7 +327,7 @@ class Plant:
 
     def tcp_m(self) -> np.ndarray:
         """The TCPs' positions in the world after the last step [m], (2, 3) in ARMS order (a copy)."""
-        return self.data.site_xpos[self._tcp_ids]
+        return self.tcp_now_m.copy()
 
     def tcp_R(self) -> np.ndarray:
         """The TCPs' rotations in the world after the last step, (2, 3, 3) in ARMS order (a copy)."""

@@ -9,7 +9,16 @@ import pytest
 from app.control import ControllerConfig
 from app.experiment import run_episode
 from app.rig import MAX_HANDLE_FORCE_N, tcp_handle_point
-from app.server.protocol import Pause, PlayTrajectory, ReleaseHandle, ScriptedPush, SetHandle, SetLoad, StepTick
+from app.server.protocol import (
+    Pause,
+    PlayTrajectory,
+    ReleaseHandle,
+    ScriptedPush,
+    SetHandle,
+    SetHandleForce,
+    SetLoad,
+    StepTick,
+)
 from app.server.runlog import RunStore
 from app.server.session import LiveSession
 from app.sim import MAX_PUSH_N, PushProfile
@@ -92,6 +101,25 @@ def test_springs_are_clamped_per_handle_and_in_sum(session: LiveSession) -> None
         peak_sum = max(peak_sum, total)
     assert peak_each <= MAX_HANDLE_FORCE_N and peak_sum <= MAX_PUSH_N
     assert peak_sum == pytest.approx(MAX_PUSH_N, rel=1e-9)
+    assert not [e for e in session.events_after(0) if e.kind in ("fault", "command_error")]
+
+
+def test_handle_forces_without_springs_are_scaled_to_the_limit_in_sum(session: LiveSession) -> None:
+    """Constant handle forces and a push on one arm (a compare follower's case: no spring) take the
+    short path; beyond MAX_PUSH_N in sum they are scaled together, in their direction."""
+    for i in range(3):  # within the limit: as given
+        session.submit(SetHandleForce(f"c{i}", "right", (0.0, 0.0, MAX_HANDLE_FORCE_N)))
+    session.tick()
+    np.testing.assert_allclose(session.plant.push_force_n("right"), [0.0, 0.0, 3 * MAX_HANDLE_FORCE_N], rtol=1e-11)
+    assert not session.plant.push_force_n("left").any()
+    session.submit(ScriptedPush(PushProfile("right", (0, 0, 1), MAX_PUSH_N, 0.0, 1.0)))
+    peak = 0.0
+    for _ in range(600):
+        session.tick()
+        f = session.plant.push_force_n("right")
+        assert f[0] == 0.0 and f[1] == 0.0 and f[2] > 0.0  # the direction kept
+        peak = max(peak, float(f[2]))
+    assert peak == pytest.approx(MAX_PUSH_N, rel=1e-9) and peak <= MAX_PUSH_N
     assert not [e for e in session.events_after(0) if e.kind in ("fault", "command_error")]
 
 
