@@ -11,10 +11,11 @@ import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from serving import came_true
+from serving import HANG_S, came_true
 
 from app.bench.server import free_port
 from app.cmp import CMP
@@ -404,3 +405,32 @@ def test_the_gain_limits_are_physically_safe(
     assert not kinds & {"safety_stop", "divergence", "command_error"}, s.events_after(0)
     assert s.snapshot().gains == Gains(**values)
     assert np.all(np.isfinite(s.snapshot().q))
+
+
+def test_a_build_that_fails_half_way_leaves_no_control_twice_when_it_is_tried_again(
+    session: LiveSession, state: ServerState, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The update thread retries a failed build; the panel must then hold each control once."""
+    from app.server.scene.gui import SceneGui
+
+    build = SceneGui.build
+    calls = []
+
+    def fails_once(self: SceneGui, gui: Any, s: Any) -> None:
+        build(self, gui, s)  # every control added, then a failure
+        calls.append(1)
+        if len(calls) == 1:
+            raise OSError("a build that fails after its controls were added")
+
+    monkeypatch.setattr(SceneGui, "build", fails_once)
+    state.session, state.status = None, "learning"
+    scene = SceneServer(state, "127.0.0.1", free_port())
+    try:
+        scene.start()
+        state.session, state.status = session, "running"  # the update thread builds: fails, then again
+        assert scene.wait_built(HANG_S)
+        assert len(calls) == 2
+        labels = [getattr(h, "label", None) for h in scene.server.gui._gui_input_handle_from_uuid.values()]
+        assert labels.count("tau_rec") == 1 and labels.count("Variant") == 1, labels
+    finally:
+        scene.stop()

@@ -233,11 +233,20 @@ class SceneServer:
             snap = session.snapshot()
             if self._n_rigs > 1 and len(snap.rigs) < self._n_rigs:
                 return  # compare mode, before the loop's first snapshot of its rigs (built once: wait for it)
-            self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
-            self.links.attach(session.robot.mj_model, self.nodes.meshes)
-            self.rig_nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
-            self._frame(max(len(snap.rigs), 1))
-            self.gui.build(self.server.gui, session)
+            try:
+                self.nodes = build_robot_nodes(self.server.scene, session.robot.mj_model, snap)
+                self.links.attach(session.robot.mj_model, self.nodes.meshes)
+                self.rig_nodes = build_rig_nodes(self.server, session.robot.mj_model, snap)
+                self._frame(max(len(snap.rigs), 1))
+                self.gui.build(self.server.gui, session)
+            except BaseException:
+                # the update thread tries again: the panel goes back to the status alone first, or a
+                # second build would add its controls beside the ones the failed one had added (the
+                # scene's nodes are replaced by name, the GUI's are not)
+                self.server.gui.reset()
+                self.gui.clear()
+                self.gui.build_status(self.server.gui)
+                raise
             self._built.set()
         for client in self.server.get_clients().values():
             self._on_client_connect(client)
