@@ -348,3 +348,20 @@ def test_without_pyarrow_the_rows_go_to_csv_exactly(tmp_path: Path, monkeypatch:
     back = read_results(path)
     assert float(back[0]["x_m"]) == 1 / 3 and back[1]["x_m"] == "" and json.loads(back[0]["push_dir"]) == [0, 1, 0]
     assert list(back[0])[:3] == ["case_id", "status", "error"]
+
+
+def test_a_worker_whose_warm_up_fails_says_why_instead_of_that_it_died(tmp_path: Path) -> None:
+    """A pool's initializer that raises only breaks the pool ("a worker process died"); the reason must
+    reach the sweep."""
+    from app.sweep.engines import LocalEngine, SweepAbortedError
+
+    not_a_folder = tmp_path / "data"
+    not_a_folder.write_text("a file where the data folder should be")
+    case = parse_spec({"grid": {"variant": "entire"}}, "s").cases()[0]
+    engine = LocalEngine(1, str(not_a_folder), [(2.5, False)])
+    try:
+        with pytest.raises(SweepAbortedError, match="could not load the sweep's CMPs") as raised:
+            engine.result(engine.submit(case))
+        assert "died" not in str(raised.value) and "StorageError: data folder" in str(raised.value)
+    finally:
+        engine.close()

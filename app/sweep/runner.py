@@ -160,7 +160,16 @@ _THREAD = threading.local()
 
 
 def run_case(case: Case, data: str | None) -> dict[str, Any]:
-    """Run one case on this worker's CaseRunner (one per process or thread, made on first use)."""
+    """Run one case on this worker's CaseRunner (one per process or thread, made on first use).
+
+    Raises:
+        SweepAbortedError: this worker's warm-up failed (warm_worker), with its reason.
+    """
+    warm_error = getattr(_THREAD, "warm_error", None)
+    if warm_error is not None:
+        from app.sweep.engines import SweepAbortedError
+
+        raise SweepAbortedError(f"a worker could not load the sweep's CMPs ({warm_error}); fix that and run again")
     runner: CaseRunner | None = getattr(_THREAD, "runner", None)
     if runner is None or runner.data != data:
         runner = _THREAD.runner = CaseRunner(data)
@@ -168,7 +177,15 @@ def run_case(case: Case, data: str | None) -> dict[str, Any]:
 
 
 def warm_worker(data: str | None, tasks: list[tuple[float, bool]]) -> None:
-    """Load the sweep's tasks and warm the kernels before the first case (a pool's initializer)."""
-    runner = _THREAD.runner = CaseRunner(data)
-    for load_kg, redundant in tasks:
-        runner.task(load_kg, redundant)
+    """Load the sweep's tasks and warm the kernels before the first case (a pool's initializer).
+
+    A failure here is kept and raised by this worker's first case (run_case), which brings its reason to
+    the sweep: raised from an initializer it would only break the pool, and the sweep would report that
+    a worker process died.
+    """
+    try:
+        runner = _THREAD.runner = CaseRunner(data)
+        for load_kg, redundant in tasks:
+            runner.task(load_kg, redundant)
+    except Exception as exc:  # any reason at all: it is reported, with its type
+        _THREAD.warm_error = f"{type(exc).__name__}: {exc}"
