@@ -130,12 +130,13 @@ def half_way_rotation(R: Mat) -> Mat:
 def lu_solve(A: Mat, b: Vec) -> Vec:
     """x = A^-1 b for a small square A: Gaussian elimination with partial pivoting, as compiled loops.
 
-    The law solves two 6x6 systems a tick. Through numba's np.linalg.solve each one copies A and b into
-    Fortran order, allocates a pivot array, scans both for non-finite values and calls LAPACK's dgesv,
-    whose small-matrix path costs more than the elimination (about 2 us of a 36 us tick, measured with
-    ``bench``); the wrapper is also seconds of a cold compile. A pivot that is exactly zero (a singular A)
-    gives x = inf, which damped_pinv_solve's bound test sends to its SVD path, as LAPACK's error did.
-    Non-finite entries give a non-finite x, which that test sends there too.
+    The law solves two 6x6 systems a tick. numba's np.linalg.solve wraps LAPACK's dgesv in copies to
+    Fortran order, a pivot array and scans for non-finite values, and that wrapper, compiled into every
+    function that solves, cost 4-5 s of a first start (serve from an empty numba cache: ready after 35-36 s
+    with it, 29-33 s with this loop, two runs each). In the tick the two cost the same, within the noise of
+    eight paired ``bench`` runs, and every episode we compared came out bit-identical. A pivot that is
+    exactly zero (a singular A) gives x = inf, which damped_pinv_solve's bound test sends to its SVD path,
+    as LAPACK's error did. Non-finite entries give a non-finite x, which that test sends there too.
     """
     n = A.shape[0]
     LU = np.empty((n, n))
