@@ -80,3 +80,25 @@ def test_the_tick_s_cpu_time_counts_its_work_but_not_its_waits() -> None:
 
     busy = measure(compute)
     assert 2000.0 <= busy["tick_cpu_p50_us"] <= busy["tick_p50_us"] + 50.0
+
+
+def test_the_percentiles_follow_every_read_at_first_then_every_500_ticks() -> None:
+    from app.server.pacing import PERCENTILES_EVERY_TICKS
+
+    stats = LoopStats()
+
+    def tick(n: int, seconds: float) -> None:
+        for _ in range(n):
+            stats.tick_s.append(seconds)
+            stats.ticks += 1
+
+    tick(10, 50e-6)
+    assert stats.summary()["tick_p50_us"] == 50.0
+    tick(20, 80e-6)  # still early: each read sorts the few samples again
+    assert stats.summary()["tick_p50_us"] == 80.0
+    tick(PERCENTILES_EVERY_TICKS, 100e-6)
+    assert stats.summary()["tick_p99_us"] == 100.0
+    tick(PERCENTILES_EVERY_TICKS - 1, 900e-6)  # later: held until PERCENTILES_EVERY_TICKS more ticks
+    assert stats.summary()["tick_p99_us"] == 100.0
+    tick(1, 900e-6)
+    assert stats.summary()["tick_p99_us"] == 900.0

@@ -26,8 +26,11 @@ MAX_LAG_S = 0.25
 
 
 #: How often LoopStats.summary() computes its percentiles again [ticks]: it is read at every publication
-#: (60 Hz), and sorting its 5000 samples each time took a share of the loop process worth saving.
-PERCENTILES_EVERY_TICKS = 100
+#: (60 Hz), and sorting its 5000 samples each time took a share of the loop process worth saving. At
+#: every 100th tick the summary still took 13 % of the loop process's publishing thread (py-spy, 5 rigs
+#: under bench --server), whose every moment on the interpreter the 1 kHz thread waits for: twice a
+#: second is as often as a person reads the figures.
+PERCENTILES_EVERY_TICKS = 500
 #: Every this many ticks the loop also times a tick's CPU time in its own thread (time.thread_time, a
 #: system call of about 1 us, too dear for every tick): the tick's own cost, without the time the
 #: thread waited for the interpreter or the processor, which the wall-clock figures include. A prime:
@@ -62,7 +65,9 @@ class LoopStats:
 
     def summary(self) -> dict[str, float]:
         """The loop's timing: SUMMARY_KEYS, each a float (the percentiles at most PERCENTILES_EVERY_TICKS old)."""
-        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS:  # (the first call always)
+        # the first call always, and every call of the loop's first PERCENTILES_EVERY_TICKS ticks (few samples to
+        # sort yet): a figure read just after a start is not held at zero for half a second
+        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS or self._percentiles_at < PERCENTILES_EVERY_TICKS:
             # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread
             # appends (iterating the deque itself could see it change)
             lag_ms = np.array(self.lag_s.copy()) * 1e3 if self.lag_s else np.zeros(1)
