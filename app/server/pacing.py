@@ -67,7 +67,8 @@ class LoopStats:
         """The loop's timing: SUMMARY_KEYS, each a float (the percentiles at most PERCENTILES_EVERY_TICKS old)."""
         # the first call always, and every call of the loop's first PERCENTILES_EVERY_TICKS ticks (few samples to
         # sort yet): a figure read just after a start is not held at zero for half a second
-        if self.ticks - self._percentiles_at >= PERCENTILES_EVERY_TICKS or self._percentiles_at < PERCENTILES_EVERY_TICKS:
+        every = PERCENTILES_EVERY_TICKS
+        if self.ticks - self._percentiles_at >= every or self._percentiles_at < every:
             # deque.copy() runs in C without giving up the GIL: a whole copy while the loop's thread
             # appends (iterating the deque itself could see it change)
             lag_ms = np.array(self.lag_s.copy()) * 1e3 if self.lag_s else np.zeros(1)
