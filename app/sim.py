@@ -116,7 +116,7 @@ class PushProfile:
 
     def magnitude_n(self, t_s: float) -> float:
         s = (t_s - self.start_s) / self.duration_s
-        return 0.0 if not 0.0 < s < 1.0 else float(self.peak_n * np.sin(np.pi * s) ** 2)
+        return 0.0 if not 0.0 < s < 1.0 else self.peak_n * math.sin(math.pi * s) ** 2  # (math: a float in, no array)
 
 
 @njit(cache=True)
