@@ -77,7 +77,9 @@ class LocalEngine(Engine):
     def __init__(
         self, workers: int, data: str | None, tasks: list[tuple[float, bool]], function: CaseFunction | None = None
     ) -> None:
-        from app.sweep.runner import run_case, warm_worker
+        from app.sweep.runner import WarmUpError, run_case, warm_worker
+
+        self._warm_up_error = WarmUpError
 
         self._n = workers
         self._data = data
@@ -101,6 +103,8 @@ class LocalEngine(Engine):
             return future.result()
         except BrokenProcessPool as exc:
             raise SweepAbortedError(f"a worker process died ({exc}); run the sweep again to resume") from None
+        except self._warm_up_error as exc:
+            raise SweepAbortedError(str(exc)) from None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -159,17 +159,19 @@ class CaseRunner:
 _THREAD = threading.local()
 
 
+class WarmUpError(BimanualCmpError):
+    """A worker's warm-up failed (warm_worker); its first case raises this with the reason."""
+
+
 def run_case(case: Case, data: str | None) -> dict[str, Any]:
     """Run one case on this worker's CaseRunner (one per process or thread, made on first use).
 
     Raises:
-        SweepAbortedError: this worker's warm-up failed (warm_worker), with its reason.
+        WarmUpError: this worker's warm-up failed (warm_worker), with its reason (the engine aborts the sweep).
     """
     warm_error = getattr(_THREAD, "warm_error", None)
     if warm_error is not None:
-        from app.sweep.engines import SweepAbortedError
-
-        raise SweepAbortedError(f"a worker could not load the sweep's CMPs ({warm_error}); fix that and run again")
+        raise WarmUpError(f"a worker could not load the sweep's CMPs ({warm_error}); fix that and run again")
     runner: CaseRunner | None = getattr(_THREAD, "runner", None)
     if runner is None or runner.data != data:
         runner = _THREAD.runner = CaseRunner(data)
