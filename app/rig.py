@@ -187,7 +187,9 @@ class ForceInputs:
         self._general = False  # whether the last tick set drag forces (the general case of apply)
         self._flange_on = [False] * len(ARMS)  # per arm: whether the last general tick set a flange force
         self._points_on = False  # whether the last general tick set spring forces at link points
-        self._packed_ids: tuple[int, ...] | None = None  # the springs _packed was packed from (their ids)
+        # the springs _packed was packed from, held: a freed Spring's id() can be a new one's, so ids alone
+        # let a spring added after another was removed reuse the removed one's pack (its body, its target)
+        self._packed_from: tuple[Spring, ...] | None = None
         self._packed: PackedSprings | None = None
         m = robot.mj_model
         self._arm_of_body = {
@@ -307,8 +309,12 @@ class ForceInputs:
     def _packed_springs(self) -> PackedSprings:
         """The springs as spring_forces_n's arrays, packed again only when a spring changed."""
         springs = tuple(self.springs.values())
-        ids = tuple(map(id, springs))
-        if ids != self._packed_ids:
+        packed_from = self._packed_from
+        if (
+            packed_from is None
+            or len(springs) != len(packed_from)
+            or any(new is not old for new, old in zip(springs, packed_from, strict=True))
+        ):
             self._packed = PackedSprings(
                 np.array([s.body_id for s in springs], dtype=np.int64),
                 np.array([s.point_body_m for s in springs], dtype=float).reshape(-1, 3),
@@ -316,7 +322,7 @@ class ForceInputs:
                 np.array([s.stiffness_n_per_m for s in springs], dtype=float),
                 np.array([s.arm for s in springs], dtype=np.int64),
             )
-            self._packed_ids = ids
+            self._packed_from = springs
         assert self._packed is not None
         return self._packed
 

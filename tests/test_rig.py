@@ -86,6 +86,24 @@ def test_a_drag_spring_pulls_its_point_with_k_times_the_stretch_at_any_link(sess
     assert lever.shape == (3,)
 
 
+def test_a_spring_that_replaces_a_released_one_pulls_its_own_link(session: LiveSession) -> None:
+    """Each release and grab in a row acts on the new link only. The springs' pack was once matched by
+    id(): a new Spring at a released one's address kept the old link and target."""
+    session.submit(PlayTrajectory(False))
+    session.tick()
+    bodies = ("left/link4", "right/link5")
+    for i in range(60):
+        body = bodies[i % 2]
+        b = session.robot.mj_model.body(body).id
+        target = point_world(session.plant.data, b, np.zeros(3)) + np.array([0.0, 0.0, 0.02 + 0.001 * i])
+        session.submit(SetHandle("c", body, (0.0, 0.0, 0.0), tuple(target), 200.0))
+        session.tick()
+        assert session.plant._point_bodies == [b], (i, body)
+        np.testing.assert_allclose(session.plant.data.xfrc_applied[b, :3], session.forces.spring_forces[("c", body)])
+        session.submit(ReleaseHandle("c", body))
+        session.tick()
+
+
 def test_springs_are_clamped_per_handle_and_in_sum(session: LiveSession) -> None:
     body, point = tcp_handle_point(session.robot, "left")
     far = (0.5, 3.0, 0.5)
