@@ -38,3 +38,8 @@ class StorageError(BimanualCmpError):
 
 class DivergenceError(BimanualCmpError):
     """The simulation produced non-finite or runaway values."""
+
+
+class SweepAbortedError(BimanualCmpError):
+    """A sweep cannot go on: a worker died or could not start, or the cluster went away; the finished
+    cases are kept, a rerun resumes."""

@@ -15,7 +15,7 @@ from concurrent.futures.process import BrokenProcessPool
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
-from app.errors import BimanualCmpError, InputError, UnknownNameError
+from app.errors import InputError, SweepAbortedError, UnknownNameError
 
 if TYPE_CHECKING:
     from app.sweep.spec import Case
@@ -29,10 +29,6 @@ FIRST_WORKER_TIMEOUT_S = 300.0
 #: How often the worker count of a Dask cluster (which may grow or shrink) is asked again [s].
 WORKER_COUNT_REFRESH_S = 2.0
 CLUSTER_EXTRA_HINT = "pip install -e '.[cluster]'"
-
-
-class SweepAbortedError(BimanualCmpError):
-    """A worker died or the cluster went away; the finished cases are kept, a rerun resumes."""
 
 
 Row = dict[str, Any]
@@ -77,9 +73,7 @@ class LocalEngine(Engine):
     def __init__(
         self, workers: int, data: str | None, tasks: list[tuple[float, bool]], function: CaseFunction | None = None
     ) -> None:
-        from app.sweep.runner import WarmUpError, run_case, warm_worker
-
-        self._warm_up_error = WarmUpError
+        from app.sweep.runner import run_case, warm_worker
 
         self._n = workers
         self._data = data
@@ -103,8 +97,6 @@ class LocalEngine(Engine):
             return future.result()
         except BrokenProcessPool as exc:
             raise SweepAbortedError(f"a worker process died ({exc}); run the sweep again to resume") from None
-        except self._warm_up_error as exc:
-            raise SweepAbortedError(str(exc)) from None
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -17,7 +17,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from app.errors import BimanualCmpError, InputError
+from app.errors import BimanualCmpError, InputError, SweepAbortedError
 from app.sweep._core import (
     ControllerConfig,
     Episode,
@@ -159,19 +159,15 @@ class CaseRunner:
 _THREAD = threading.local()
 
 
-class WarmUpError(BimanualCmpError):
-    """A worker's warm-up failed (warm_worker); its first case raises this with the reason."""
-
-
 def run_case(case: Case, data: str | None) -> dict[str, Any]:
     """Run one case on this worker's CaseRunner (one per process or thread, made on first use).
 
     Raises:
-        WarmUpError: this worker's warm-up failed (warm_worker), with its reason (the engine aborts the sweep).
+        SweepAbortedError: this worker's warm-up failed (warm_worker), with its reason.
     """
     warm_error = getattr(_THREAD, "warm_error", None)
     if warm_error is not None:
-        raise WarmUpError(f"a worker could not load the sweep's CMPs ({warm_error}); fix that and run again")
+        raise SweepAbortedError(f"a worker could not load the sweep's CMPs ({warm_error}); fix that and run again")
     runner: CaseRunner | None = getattr(_THREAD, "runner", None)
     if runner is None or runner.data != data:
         runner = _THREAD.runner = CaseRunner(data)
