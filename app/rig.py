@@ -279,9 +279,10 @@ class ForceInputs:
             if t_s - start > push.start_s + push.duration_s:
                 self.scripted = None
         arm_limit = MAX_PUSH_N * CLAMP_MARGIN
-        if self.springs or self._points_on or any(math.hypot(*row) > arm_limit for row in flange):
+        points = bool(self.springs) or self._points_on  # springs now, or their forces of the last tick to remove
+        if points or any(math.hypot(*row) > arm_limit for row in flange):
             k = self._packed_springs()
-            forces, points, scaled = spring_forces_n(
+            forces, at, scaled = spring_forces_n(
                 plant.body_xpos,
                 plant.body_xmat,
                 k.body_ids,
@@ -299,12 +300,12 @@ class ForceInputs:
             if on or self._flange_on[i]:  # an arm with no flange force and none left over: no call
                 plant.set_push(arm, row)  # first: set_point_forces checks each arm's sum with it
                 self._flange_on[i] = on
-        if self.springs or self._points_on:  # (no spring now nor at the last tick: no call)
-            plant.set_point_forces(k.body_ids, forces, points)
+        if points:  # (spring_forces_n ran above)
+            plant.set_point_forces(k.body_ids, forces, at)
             self._points_on = bool(self.springs)
             keys = list(self.springs)
             self.spring_forces = dict(zip(keys, forces, strict=True))
-            self.spring_points = dict(zip(keys, points, strict=True))
+            self.spring_points = dict(zip(keys, at, strict=True))
 
     def _packed_springs(self) -> PackedSprings:
         """The springs as spring_forces_n's arrays, packed again only when a spring changed."""

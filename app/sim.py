@@ -231,10 +231,8 @@ class Plant:
         try:  # plain floats: this runs every tick of a push (tolist is the fast way out of a float64 array)
             if type(force_world_n) is np.ndarray and force_world_n.dtype == FLOAT64 and force_world_n.shape == (3,):
                 fx, fy, fz = force_world_n.tolist()
-            elif type(force_world_n) is list and len(force_world_n) == 3:  # (a rig's flange rows)
-                fx, fy, fz = float(force_world_n[0]), float(force_world_n[1]), float(force_world_n[2])
-            else:
-                fx, fy, fz = (float(v) for v in force_world_n)
+            else:  # any three numbers (a rig's flange rows are lists of floats)
+                fx, fy, fz = map(float, force_world_n)
         except (TypeError, ValueError):
             raise InputError(f"push force must be 3 finite numbers in N, got {force_world_n!r}") from None
         if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
