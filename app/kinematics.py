@@ -117,6 +117,45 @@ def task_pose(tcp_1: TcpState, tcp_2: TcpState) -> TaskPose:
 
 
 @njit(cache=True)
+def tcp_from_joint(
+    J_world: Mat, first_col: int, n_arm: int, p_joint: Vec, R_joint: Mat, p_local: Vec, R_local: Mat
+) -> TcpState:
+    """One TCP from its parent joint: what pinocchio's updateFramePlacement and getFrameJacobian
+    (LOCAL_WORLD_ALIGNED) give, read from the joint quantities already in its Data, without two calls
+    from Python each tick.
+
+    Args:
+        J_world (6, n_q): pinocchio's joint Jacobians in the WORLD frame (``data.J``, which crba in the
+            WORLD convention and computeJointJacobians fill): each column the joint's spatial velocity
+            [v; w] at the world origin.
+        first_col, n_arm: the arm's columns, first_col to first_col + n_arm.
+        p_joint [m], R_joint: the parent joint's placement in the world (``data.oMi``).
+        p_local [m], R_local: the TCP frame's placement in that joint's frame (``model.frames[f].placement``).
+
+    Returns:
+        TcpState: p = p_joint + R_joint p_local, R = R_joint R_local, and J (6, n_arm), whose columns move
+        the TCP point at v + w x p = v - p x w (the angular rows are the joint Jacobian's).
+    """
+    p, R = np.empty(3), np.zeros((3, 3))
+    for i in range(3):
+        acc = 0.0
+        for k in range(3):
+            acc += R_joint[i, k] * p_local[k]
+            for j in range(3):
+                R[i, j] += R_joint[i, k] * R_local[k, j]
+        p[i] = acc + p_joint[i]
+    J = np.empty((6, n_arm))
+    for c in range(n_arm):
+        col = first_col + c
+        w_0, w_1, w_2 = J_world[3, col], J_world[4, col], J_world[5, col]
+        J[0, c] = J_world[0, col] - (p[1] * w_2 - p[2] * w_1)
+        J[1, c] = J_world[1, col] - (p[2] * w_0 - p[0] * w_2)
+        J[2, c] = J_world[2, col] - (p[0] * w_1 - p[1] * w_0)
+        J[3, c], J[4, c], J[5, c] = w_0, w_1, w_2
+    return TcpState(p, R, J)
+
+
+@njit(cache=True)
 def task_jacobian(J_1: Mat, J_2: Mat) -> Mat:
     """Eqs. j_abs, j_rel, bi-man_diff_kin: J = [J_abs; J_rel] = [[J_1/2, J_2/2], [-J_1, J_2]], (12, 2 n_arm)."""
     n = J_1.shape[1]

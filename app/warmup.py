@@ -107,9 +107,20 @@ def compile_hold_term() -> None:
 
 def compile_kinematics() -> None:
     """Part two, first: the task kinematics (the tick's and the CMP learning's, app.kinematics)."""
-    from app.kinematics import TaskTarget, TcpState, desired_task_velocity, task_error, task_jacobian, task_pose
+    from app.kinematics import (
+        TaskTarget,
+        TcpState,
+        desired_task_velocity,
+        task_error,
+        task_jacobian,
+        task_pose,
+        tcp_from_joint,
+    )
 
     J_1, J_2, _, _, v3 = _stand_ins()
+    # as the tick reads the TCPs off pinocchio's Data: its joint Jacobians and rotations are column-major views
+    R_joint = np.asfortranarray(np.eye(3))
+    tcp_from_joint(np.asfortranarray(np.hstack((J_1, J_2))), 0, STAND_IN_N_ARM, v3, R_joint, v3, np.eye(3))
     tcp = TcpState(v3, np.eye(3), J_1)
     pose = task_pose(tcp, tcp._replace(J=J_2))
     task_jacobian(J_1, J_2)

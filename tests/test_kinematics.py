@@ -14,6 +14,7 @@ from app.kinematics import (
     orientation_error,
     solve_ik_trajectory,
     task_error,
+    tcp_from_joint,
 )
 from app.robot import Robot
 from app.trajectory import TaskSpec, task_targets
@@ -36,6 +37,46 @@ def test_task_jacobian_matches_finite_differences_of_positions(kin: ArmKinematic
         v = J @ qd
         np.testing.assert_allclose(v[0:3], (plus.p_abs - minus.p_abs) / (2 * h), atol=1e-6)
         np.testing.assert_allclose(v[6:9], (plus.p_rel - minus.p_rel) / (2 * h), atol=1e-6)
+
+
+def test_a_tcp_read_off_its_joint_is_pinocchios_frame(robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]
+    """tcp_from_joint (what the tick reads) against pinocchio's own updateFramePlacement and
+    getFrameJacobian(LOCAL_WORLD_ALIGNED), and against finite differences of the frame's position, for the
+    arms' TCPs and for a tool frame with an offset and a turn on each (the arms' TCPs sit on their joints)."""
+    model = pin.Model(robot.pin_model)
+    frames = []
+    for arm in ("left", "right"):
+        tcp = model.frames[robot.tcp_frame_id[arm]]
+        offset = pin.SE3(pin.exp3(rng.normal(size=3)), rng.uniform(-0.1, 0.1, 3))
+        tool = model.addFrame(pin.Frame(f"{arm}_tool", tcp.parentJoint, robot.tcp_frame_id[arm], offset, pin.OP_FRAME))
+        frames += [robot.tcp_frame_id[arm], tool]
+    data = model.createData()
+    n = robot.n_arm
+    for _ in range(3):
+        q = robot.q_home + rng.uniform(-0.5, 0.5, robot.n_q)
+        pin.crba(model, data, q, pin.Convention.WORLD)  # as the controller: it fills data.J and data.oMi
+        for i, f in enumerate(frames):
+            frame = model.frames[f]
+            joint = data.oMi[frame.parentJoint]
+            first = 0 if i < 2 else n
+            tcp = tcp_from_joint(
+                data.J, first, n, joint.translation, joint.rotation,
+                frame.placement.translation.copy(), frame.placement.rotation.copy(order="C"),
+            )  # fmt: skip
+            placement = pin.updateFramePlacement(model, data, f)
+            J = pin.getFrameJacobian(model, data, f, pin.LOCAL_WORLD_ALIGNED)[:, first : first + n]
+            np.testing.assert_allclose(tcp.p, placement.translation, atol=1e-14)
+            np.testing.assert_allclose(tcp.R, placement.rotation, atol=1e-14)
+            np.testing.assert_allclose(tcp.J, J, atol=1e-14)
+            h, qd = 1e-6, rng.normal(size=robot.n_q)
+            qd[np.r_[0:first, first + n : robot.n_q]] = 0.0  # the arm's own joints move the point
+            positions = []
+            for sign in (1.0, -1.0):
+                d = model.createData()
+                pin.framesForwardKinematics(model, d, q + sign * h * qd)
+                positions.append(d.oMf[f].translation.copy())
+            moved = (positions[0] - positions[1]) / (2 * h)
+            np.testing.assert_allclose(tcp.J[:3] @ qd[first : first + n], moved, atol=1e-7)
 
 
 def test_relative_angular_velocity_is_exact(kin: ArmKinematics, robot: Robot, rng) -> None:  # type: ignore[no-untyped-def]

@@ -28,18 +28,16 @@ from app.errors import InputError
 from app.kinematics import SIGMA_MIN, ArmKinematics
 from app.robot import ARMS, Robot
 
-#: pinocchio's enums, looked up once (the tick passes them every call).
+#: pinocchio's enum, looked up once (the tick passes it every call).
 WORLD = pin.Convention.WORLD
-LOCAL_WORLD_ALIGNED = pin.LOCAL_WORLD_ALIGNED
 
 
 class Controller:
     """Holds the pinocchio workspace, the reference and the law's parameters; ``step`` is one tick.
 
     Each tick it asks pinocchio for M(q) with the joint placements and Jacobians (crba in the WORLD
-    convention computes all three), the nonlinear effects and the TCP frames, and hands them to
-    ``laws.control_tick``: the Jacobians as arguments, the rest through views into its pinocchio Data
-    (laws.RigidBodyViews).
+    convention computes all three) and the nonlinear effects, and hands them to ``laws.control_tick``
+    through views into its pinocchio Data (laws.RigidBodyViews); the tick reads the TCPs off their joints.
     """
 
     def __init__(
@@ -52,14 +50,21 @@ class Controller:
         self.config = config or ControllerConfig()
         self._model, self._data = self.kin.model, self.kin.data
         self._frames = tuple(robot.tcp_frame_id[a] for a in ARMS)
-        placements = [self._data.oMf[f] for f in self._frames]
+        joints = [self._data.oMi[self._model.frames[f].parentJoint] for f in self._frames]
+        # the frames' fixed placements on their joints, copied (constants of the model)
+        local = [self._model.frames[f].placement for f in self._frames]
         self._rigid = RigidBodyViews(
             self._data.M.T,  # C-ordered: pinocchio's crba fills both triangles, so this is M, read without a copy
             self._data.nle,
-            placements[0].translation,
-            placements[0].rotation,
-            placements[1].translation,
-            placements[1].rotation,
+            self._data.J,
+            joints[0].translation,
+            joints[0].rotation,
+            local[0].translation.copy(order="C"),
+            local[0].rotation.copy(order="C"),
+            joints[1].translation,
+            joints[1].rotation,
+            local[1].translation.copy(order="C"),
+            local[1].rotation.copy(order="C"),
         )
         M = pin.crba(robot.pin_model, robot.pin_model.createData(), robot.q_home)
         self._M_home_diag = np.diag(M).copy()
@@ -171,14 +176,11 @@ class Controller:
         if table is not self._table:
             self._use_table(table)
         model, data = self._model, self._data
-        # into data, which the tick reads through self._rigid: M, nle and the TCPs' placements (getFrameJacobian
-        # sets a frame's placement, data.oMf[f] = data.oMi[parent] * placement, as updateFramePlacement does)
+        # into data, which the tick reads through self._rigid: M, the joint placements and Jacobians (crba in
+        # the WORLD convention computes all three; the tick reads the TCPs off their joints), and nle
         pin.crba(model, data, q, WORLD)
         pin.nonLinearEffects(model, data, q, qd)
-        f_1, f_2 = self._frames
-        J_1 = pin.getFrameJacobian(model, data, f_1, LOCAL_WORLD_ALIGNED)
-        J_2 = pin.getFrameJacobian(model, data, f_2, LOCAL_WORLD_ALIGNED)
-        return self._tick(self._ctx, row, t_s, q, qd, tau_measured, J_1, J_2)
+        return self._tick(self._ctx, row, t_s, q, qd, tau_measured)
 
     def _first_tick(self, *args: Any) -> bool:
         """The first tick of a context, through numba's dispatcher (which loads or compiles the version for

@@ -20,9 +20,10 @@ arm 2 pushes it the *same* way arm 1 is pushed, which is what the paper's ``- ta
 sensor's opposite sign. So here the term is added; the variants keep the paper's names.
 
 Every function is compiled with numba and callable from Python. ``control_tick`` composes them for
-one tick from what pinocchio computed (TCP placements, frame Jacobians, M(q) and the nonlinear
-effects) and writes every term into one row of a ``TermsTable``. Nothing here re-derives a rigid-body
-quantity: RNEA is linear in the acceleration, so ``M qdd + nle`` is pinocchio's rnea at any qdd.
+one tick from what pinocchio computed (M(q), the nonlinear effects, the joint placements and Jacobians; the
+TCPs' placements and Jacobians are read off their joints' by kinematics.tcp_from_joint) and writes every term
+into one row of a ``TermsTable``. Nothing here re-derives a rigid-body quantity: RNEA is linear in the
+acceleration, so ``M qdd + nle`` is pinocchio's rnea at any qdd.
 """
 
 from __future__ import annotations
@@ -36,7 +37,6 @@ from numba.experimental import structref
 from app.control.config import VFT_TRANSLATIONS
 from app.kinematics import (
     TaskTarget,
-    TcpState,
     add_into,
     copy_into,
     cross3,
@@ -46,6 +46,7 @@ from app.kinematics import (
     task_error,
     task_jacobian,
     task_pose,
+    tcp_from_joint,
 )
 
 #: The translations' codes inside the compiled tick (their index in VFT_TRANSLATIONS).
@@ -125,20 +126,28 @@ class ControlTerms(NamedTuple):
 
 
 class RigidBodyViews(NamedTuple):
-    """pinocchio's results that the tick reads, as views into the Controller's pinocchio Data, which
-    Controller.step_into refreshes before each tick (so passing them costs nothing per tick).
+    """pinocchio's results that the tick reads, as views into the Controller's pinocchio Data (and, for the
+    TCP frames' fixed placements, its Model), which Controller.step_into refreshes before each tick (so
+    passing them costs nothing per tick).
 
     M (n_q, n_q): crba (the transpose view of pinocchio's column-major M, which is symmetric: C-ordered, as
-    the tick's products read it); nle (n_q,): nonLinearEffects; p_1, R_1 and p_2, R_2: the TCPs' placements in the
-    world [m] (3,) and (3, 3), which getFrameJacobian sets as it computes the frame's Jacobian.
+    the tick's products read it); nle (n_q,): nonLinearEffects; J (6, n_q): the joint Jacobians in the
+    world frame, which crba in the WORLD convention computes; p_joint_i [m] (3,), R_joint_i (3, 3): the
+    placement in the world of the joint that carries arm i's TCP, which crba computes too; p_local_i,
+    R_local_i: the TCP frame's placement in that joint's frame (kinematics.tcp_from_joint).
     """
 
     M: np.ndarray
     nle: np.ndarray
-    p_1: np.ndarray
-    R_1: np.ndarray
-    p_2: np.ndarray
-    R_2: np.ndarray
+    J: np.ndarray
+    p_joint_1: np.ndarray
+    R_joint_1: np.ndarray
+    p_local_1: np.ndarray
+    R_local_1: np.ndarray
+    p_joint_2: np.ndarray
+    R_joint_2: np.ndarray
+    p_local_2: np.ndarray
+    R_local_2: np.ndarray
 
 
 class TermsTable(NamedTuple):
@@ -473,8 +482,6 @@ def control_tick(
     q: np.ndarray,
     qd: np.ndarray,
     tau_measured: np.ndarray,
-    J_1_full: np.ndarray,
-    J_2_full: np.ndarray,
 ) -> bool:
     """One control tick: every term of eq. final_ctrl written into row ``row`` of ``ctx.out``.
 
@@ -484,7 +491,6 @@ def control_tick(
         row: the row of ctx.out to write.
         t_s: time along the reference [s] (the reference holds its last row after the end).
         q, qd, tau_measured: the measured state and link-side joint torques (n_q,).
-        J_1_full, J_2_full: the TCPs' world-aligned frame Jacobians (6, n_q).
 
     Returns:
         Whether the torque limits clamped tau_u.
@@ -493,12 +499,12 @@ def control_tick(
     rigid = ctx.rigid  # type: ignore[attr-defined]
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
-    # C-ordered copies of the Jacobian blocks and rotations (M comes C-ordered: no copy): the functions below
-    # then compile for the one layout the Python callers give them too, not once more for pinocchio's F order
+    # the TCPs from their joints, as C-ordered arrays (M comes C-ordered: no copy): the functions below then
+    # compile for the one layout the Python callers give them too, not once more for pinocchio's F order
     M, nle = np.ascontiguousarray(rigid.M), rigid.nle
-    J_1, J_2 = np.ascontiguousarray(J_1_full[:, :n]), np.ascontiguousarray(J_2_full[:, n:])
-    tcp_1 = TcpState(rigid.p_1, np.ascontiguousarray(rigid.R_1), J_1)
-    tcp_2 = TcpState(rigid.p_2, np.ascontiguousarray(rigid.R_2), J_2)
+    tcp_1 = tcp_from_joint(rigid.J, 0, n, rigid.p_joint_1, rigid.R_joint_1, rigid.p_local_1, rigid.R_local_1)
+    tcp_2 = tcp_from_joint(rigid.J, n, n, rigid.p_joint_2, rigid.R_joint_2, rigid.p_local_2, rigid.R_local_2)
+    J_1, J_2 = tcp_1.J, tcp_2.J
     pose = task_pose(tcp_1, tcp_2)
     J = task_jacobian(J_1, J_2)
     q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
