@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 
 from app.control import Controller, ControllerConfig, Reference, TermsTable, safety_torque
+from app.control.controller import compiled_version
 from app.errors import DivergenceError, InputError, UnknownNameError
 from app.robot import ARMS, Robot, check_arm
 from app.sim import MAX_PUSH_N, Measurement, Plant, PushProfile, SensorConfig
@@ -425,6 +426,9 @@ class Rig:
         self.events: list[tuple[str, str]] = []  # (kind, message) since the caller last took them
         self._last_row = 0
         self.meas = self.reset()
+        qd = self.meas.qd
+        fastest_joint_speed(qd)
+        self._fastest = compiled_version(fastest_joint_speed, (qd,)) or fastest_joint_speed
 
     # -- state -------------------------------------------------------------------------------------
     def reset(self, q: np.ndarray | None = None) -> Measurement:
@@ -488,7 +492,7 @@ class Rig:
             clock.t_s = 0.0 if clock.looping and t >= clock.duration_s else t
         if self._live:
             self._judge_live(meas)
-        elif fastest_joint_speed(meas.qd) > self._divergence_speed:
+        elif self._fastest(meas.qd) > self._divergence_speed:
             raise DivergenceError(f"joint speed beyond 3x the LWR-4's limit at t = {meas.t_s:.3f} s")
         return meas
 

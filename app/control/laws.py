@@ -452,6 +452,14 @@ class TickContext(structref.StructRefProxy):
     aligned_translation), rigid (RigidBodyViews), out (the TermsTable the tick writes into).
     """
 
+    # the fields' types, for mypy: compiled code reads them (the Python proxy object has no such attributes)
+    ref: Any
+    par: LawParams
+    accel_state: np.ndarray
+    force_state: np.ndarray
+    rigid: RigidBodyViews
+    out: TermsTable
+
     def __new__(cls, *fields: Any) -> TickContext:
         """TickContext(ref, par, accel_state, force_state, rigid, out), built by new_tick_context: structref's
         own constructor would be compiled anew in every process (it is not cached)."""
@@ -495,30 +503,39 @@ def control_tick(
     Returns:
         Whether the torque limits clamped tau_u.
     """
-    ref, par, accel_state, out = ctx.ref, ctx.par, ctx.accel_state, ctx.out  # type: ignore[attr-defined]
-    rigid = ctx.rigid  # type: ignore[attr-defined]
+    # The reference's, the views' and the table's arrays are taken out of their tuples here, before the first
+    # call, and the tuples are not used again: a tuple of arrays held across calls costs a reference count
+    # up and down per array (atomic operations, about 1 us a tick for these three), which numba prunes only
+    # within one block of code. (The table's rows are reached through ctx.out at the end, each on its own.)
+    ref, par, rigid = ctx.ref, ctx.par, ctx.rigid
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
+    q_d, qd_d, qdd_d, tau_rec_k, v_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k], ref.tau_rec[k], ref.v_d[k]
+    p_absd, R_absd, p_reld_abs, R_reld = ref.p_absd[k], ref.R_absd[k], ref.p_reld_abs[k], ref.R_reld[k]
+    wrench_1, wrench_2 = ref.wrench_d[k, 0], ref.wrench_d[k, 1]
+    r_flange_1, r_flange_2 = ref.r_flange[k, 0], ref.r_flange[k, 1]
     # the TCPs from their joints, as C-ordered arrays (M comes C-ordered: no copy): the functions below then
     # compile for the one layout the Python callers give them too, not once more for pinocchio's F order
-    M, nle = np.ascontiguousarray(rigid.M), rigid.nle
-    tcp_1 = tcp_from_joint(rigid.J, 0, n, rigid.p_joint_1, rigid.R_joint_1, rigid.p_local_1, rigid.R_local_1)
-    tcp_2 = tcp_from_joint(rigid.J, n, n, rigid.p_joint_2, rigid.R_joint_2, rigid.p_local_2, rigid.R_local_2)
+    M, nle, J_world = rigid.M, rigid.nle, rigid.J
+    p_joint_1, R_joint_1, p_local_1, R_local_1 = rigid.p_joint_1, rigid.R_joint_1, rigid.p_local_1, rigid.R_local_1
+    p_joint_2, R_joint_2, p_local_2, R_local_2 = rigid.p_joint_2, rigid.R_joint_2, rigid.p_local_2, rigid.R_local_2
+    M = np.ascontiguousarray(M)
+    tcp_1 = tcp_from_joint(J_world, 0, n, p_joint_1, R_joint_1, p_local_1, R_local_1)
+    tcp_2 = tcp_from_joint(J_world, n, n, p_joint_2, R_joint_2, p_local_2, R_local_2)
     J_1, J_2 = tcp_1.J, tcp_2.J
     pose = task_pose(tcp_1, tcp_2)
     J = task_jacobian(J_1, J_2)
-    q_d, qd_d, qdd_d = ref.q_d[k], ref.qd_d[k], ref.qdd_d[k]
-    qdd_est = filtered_acceleration(accel_state, qd, par.accel_alpha, par.dt_s)
+    qdd_est = filtered_acceleration(ctx.accel_state, qd, par.accel_alpha, par.dt_s)
 
     f_dyn = rigid_body_torque(M, nle, qdd_d) + par.damping * qd
     tau_imp = joint_impedance(par.K_q, par.D_q, q_d, q, qd_d, qd)
-    tau_rec = ref.tau_rec[k] if par.tau_rec_on else np.zeros(2 * n)
+    tau_rec = tau_rec_k if par.tau_rec_on else np.zeros(2 * n)
 
     zero = np.zeros(3)
-    target = TaskTarget(ref.p_absd[k], ref.R_absd[k], ref.p_reld_abs[k], ref.R_reld[k], ref.v_d[k, :6], zero, zero)
+    target = TaskTarget(p_absd, R_absd, p_reld_abs, R_reld, v_d[:6], zero, zero)
     e = task_error(pose, target)
     if par.tau_biman_on:
-        tau_biman = symmetric_task_torque(J, par.K_task, e, par.D_task, ref.v_d[k] - matvec(J, qd))
+        tau_biman = symmetric_task_torque(J, par.K_task, e, par.D_task, v_d - matvec(J, qd))
         if par.redundant:
             tau_biman += nullspace_posture_torque(J, par.K_s1, par.K_q, q_d, q, par.sigma_min)
     else:
@@ -528,10 +545,10 @@ def control_tick(
     # measured motion (acceleration from filtered differences of qd), plus the load
     tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
     if par.expected_posture:
-        add_into(tau_expected[:n], expected_load_torque(J_1, tcp_1.R, ref.wrench_d[k, 0], ref.r_flange[k, 0]))
-        add_into(tau_expected[n:], expected_load_torque(J_2, tcp_2.R, ref.wrench_d[k, 1], ref.r_flange[k, 1]))
+        add_into(tau_expected[:n], expected_load_torque(J_1, tcp_1.R, wrench_1, r_flange_1))
+        add_into(tau_expected[n:], expected_load_torque(J_2, tcp_2.R, wrench_2, r_flange_2))
     else:
-        tau_expected += ref.tau_rec[k]
+        tau_expected += tau_rec_k
     dtau = tau_expected - tau_measured
     f_1 = external_wrench(J_1, np.ascontiguousarray(dtau[:n]), par.sigma_min)
     f_2 = external_wrench(J_2, np.ascontiguousarray(dtau[n:]), par.sigma_min)
@@ -546,7 +563,7 @@ def control_tick(
             np.ascontiguousarray(dtau[:n]),
             np.ascontiguousarray(dtau[n:]),
             par.sigma_min,
-            ctx.force_state,  # type: ignore[attr-defined]
+            ctx.force_state,
             par.force_alpha,
         )
     elif par.translation == DISPLACEMENT:
@@ -567,7 +584,7 @@ def control_tick(
             matvec(np.ascontiguousarray(J[3:6]), qd),
             np.ascontiguousarray(e[9:12]),
             matvec(np.ascontiguousarray(J[9:12]), qd),
-            matvec(pose.R_abs, ref.p_reld_abs[k]),
+            matvec(pose.R_abs, p_reld_abs),
             par.sigma_min,
         )
     else:
@@ -576,19 +593,19 @@ def control_tick(
     tau_ff = tau_rec + tau_biman + tau_vft + tau_hold
     tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, par.tau_max)
     # (copy_into, not slice assignments: see there)
-    copy_into(out.tau_u[row], tau_u)
-    copy_into(out.tau_impedance[row], tau_imp)
-    copy_into(out.f_dyn[row], f_dyn)
-    copy_into(out.tau_rec[row], tau_rec)
-    copy_into(out.tau_biman[row], tau_biman)
-    copy_into(out.tau_vft[row], tau_vft)
-    copy_into(out.tau_hold[row], tau_hold)
-    copy_into(out.tau_ff[row], tau_ff)
-    copy_into(out.tau_expected[row], tau_expected)
-    copy_into(out.dtau[row], dtau)
-    copy_into(out.wrench_est[row, 0], f_1)
-    copy_into(out.wrench_est[row, 1], f_2)
-    copy_into(out.e_task[row], e)
-    copy_into(out.q_d[row], q_d)
-    out.saturated[row] = saturated
+    copy_into(ctx.out.tau_u[row], tau_u)
+    copy_into(ctx.out.tau_impedance[row], tau_imp)
+    copy_into(ctx.out.f_dyn[row], f_dyn)
+    copy_into(ctx.out.tau_rec[row], tau_rec)
+    copy_into(ctx.out.tau_biman[row], tau_biman)
+    copy_into(ctx.out.tau_vft[row], tau_vft)
+    copy_into(ctx.out.tau_hold[row], tau_hold)
+    copy_into(ctx.out.tau_ff[row], tau_ff)
+    copy_into(ctx.out.tau_expected[row], tau_expected)
+    copy_into(ctx.out.dtau[row], dtau)
+    copy_into(ctx.out.wrench_est[row, 0], f_1)
+    copy_into(ctx.out.wrench_est[row, 1], f_2)
+    copy_into(ctx.out.e_task[row], e)
+    copy_into(ctx.out.q_d[row], q_d)
+    ctx.out.saturated[row] = saturated
     return saturated
