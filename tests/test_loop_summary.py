@@ -22,6 +22,9 @@ def test_a_summary_read_while_the_loop_appends_never_sees_a_deque_change_under_i
     """The scene and the API read the summary from their own threads while the loop's thread ticks."""
     import sys
     import threading
+    import time
+
+    from serving import HANG_S
 
     stats = LoopStats()
     stop = threading.Event()
@@ -38,15 +41,20 @@ def test_a_summary_read_while_the_loop_appends_never_sees_a_deque_change_under_i
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)  # as the live loop runs
     thread = threading.Thread(target=loop, daemon=True)
     thread.start()
+    reads, ceiling = 0, time.monotonic() + HANG_S
     try:
-        for _ in range(300):
+        # read until the deques were full and turning over while they were read (the loop's own count, not
+        # a number of reads: a busy machine gives the loop's thread fewer turns between two reads)
+        while reads < 300 or stats.ticks <= 5000:
             summary = stats.summary()
             assert set(summary) == set(SUMMARY_KEYS)
+            reads += 1
+            assert time.monotonic() < ceiling, f"the loop's thread made {stats.ticks} ticks in {HANG_S} s"
     finally:
         stop.set()
         thread.join()
         sys.setswitchinterval(interval)
-    assert stats.ticks > 5000  # the deques were full and turning over while they were read
+    assert stats.ticks > 5000
 
 
 def test_the_tick_s_cpu_time_counts_its_work_but_not_its_waits() -> None:
