@@ -505,8 +505,8 @@ def control_tick(
     """
     # The reference's, the views' and the table's arrays are taken out of their tuples here, before the first
     # call, and the tuples are not used again: a tuple of arrays held across calls costs a reference count
-    # up and down per array (atomic operations, about 1 us a tick for these three), which numba prunes only
-    # within one block of code. (The table's rows are reached through ctx.out at the end, each on its own.)
+    # up and down per array (atomic operations; 0.2-0.3 us of the law alone, called in a loop), which numba
+    # prunes only within one block of code. (The table's rows are reached through ctx.out at the end, each on its own.)
     ref, par, rigid = ctx.ref, ctx.par, ctx.rigid
     n = par.n_arm
     k = min(max(int(np.rint(t_s / ref.dt_s)), 0), ref.t_s.shape[0] - 1)
