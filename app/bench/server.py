@@ -38,6 +38,8 @@ import msgspec
 import numpy as np
 import zstandard
 
+from app.cmp.store import data_dir
+
 MAX_SECONDS = 120.0
 MAX_CLIENTS = 16
 MAX_RATE_HZ = 500.0
@@ -542,7 +544,7 @@ def run_server_bench(
     variants = bench_variants(compare)
     extra = ["--compare", ",".join(variants)] if compare > 1 else []
     port, viser_port = free_port(), free_port()
-    folder = data or os.environ.get("BIMANUAL_CMP_DATA") or str(Path(__file__).resolve().parent.parent / "data")
+    folder = str(data_dir(data))  # the one rule of every command: --data, $BIMANUAL_CMP_DATA or <repo>/data
     log = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally below, after the server)
     proc = subprocess.Popen(
         [
