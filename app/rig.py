@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from app.control import Controller, ControllerConfig, Reference, TermsTable, safety_torque
-from app.control.controller import compiled_version
+from app.control.controller import compiled_for
 from app.errors import DivergenceError, InputError, UnknownNameError
 from app.robot import ARMS, Robot, check_arm
 from app.sim import MAX_PUSH_N, Measurement, Plant, PushProfile, SensorConfig
@@ -426,9 +426,9 @@ class Rig:
         self.events: list[tuple[str, str]] = []  # (kind, message) since the caller last took them
         self._last_row = 0
         self.meas = self.reset()
-        qd = self.meas.qd
-        fastest_joint_speed(qd)
-        self._fastest = compiled_version(fastest_joint_speed, (qd,)) or fastest_joint_speed
+        # the safety policy's per-tick checks, called as their compiled versions (no dispatcher per tick)
+        self._fastest = compiled_for(fastest_joint_speed, self.meas.qd)
+        self._over_limit = compiled_for(joint_over_limit, self.meas.qd, self._qd_limit)
 
     # -- state -------------------------------------------------------------------------------------
     def reset(self, q: np.ndarray | None = None) -> Measurement:
@@ -507,7 +507,7 @@ class Rig:
         """The live safety stop with its hysteresis (see SafetyPolicy.LIVE)."""
         dt = self.plant.dt_s
         if not self.safety_stop:
-            joint = joint_over_limit(meas.qd, self._qd_limit)
+            joint = self._over_limit(meas.qd, self._qd_limit)
             if joint >= 0:
                 self.safety_stop = True
                 self._rest_s = 0.0
@@ -519,7 +519,7 @@ class Rig:
             elif self._ramp < 1.0:
                 self._ramp = min(1.0, self._ramp + dt / RESUME_RAMP_S)
             return
-        at_rest = fastest_joint_speed(meas.qd) < REST_QD_RAD_S and not self.forces.active
+        at_rest = self._fastest(meas.qd) < REST_QD_RAD_S and not self.forces.active
         self._rest_s = self._rest_s + dt if at_rest else 0.0
         if self._rest_s >= REST_HOLD_S:
             self.safety_stop = False

@@ -198,6 +198,13 @@ def compiled_version(dispatcher: Any, args: tuple[Any, ...]) -> Callable[..., An
     return None if compiled is None else compiled.entry_point  # type: ignore[no-any-return]
 
 
+def compiled_for(dispatcher: Any, *args: Any) -> Callable[..., Any]:
+    """A numba dispatcher's compiled version for the types of ``args``, loaded or compiled now by calling it
+    once with them (compiled_version; the dispatcher itself if it has none)."""
+    dispatcher(*args)
+    return compiled_version(dispatcher, args) or dispatcher
+
+
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:
     """The safe stop: gravity of the robot, the learned load torque held, and strong joint damping [Nm]."""
     g = pin.computeGeneralizedGravity(robot.pin_model, pin_data, q)
