@@ -26,6 +26,7 @@ from numba import njit
 from app.errors import InputError
 from app.linalg import SIGMA_MIN, copy_into, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec
 from app.linalg import add_into as add_into  # re-exported for the law, as matTvec
+from app.linalg import dot as dot  # re-exported for the law
 from app.linalg import matTvec as matTvec  # re-exported: the law imports its helpers from here
 from app.robot import ARMS, Robot
 
@@ -202,9 +203,9 @@ def desired_task_velocity(pose: TaskPose, target: TaskTarget) -> Vec:
     """
     v = np.empty(12)
     copy_into(v[0:6], target.v_absd)
-    p_reld_w = pose.R_abs @ target.p_reld_abs
-    copy_into(v[6:9], pose.R_abs @ target.pd_reld_abs + cross3(target.v_absd[3:6], p_reld_w))
-    copy_into(v[9:12], pose.R_1 @ target.w_reld_1)
+    p_reld_w = matvec(pose.R_abs, target.p_reld_abs)
+    copy_into(v[6:9], matvec(pose.R_abs, target.pd_reld_abs) + cross3(target.v_absd[3:6], p_reld_w))
+    copy_into(v[9:12], matvec(pose.R_1, target.w_reld_1))
     return v
 
 

@@ -1,6 +1,7 @@
 """Small dense linear algebra and SO(3) helpers, compiled with numba (below kinematics, the plant and the law).
 
     matmul, matvec, matTvec   products of small matrices as loops (no BLAS call per product)
+    dot                       the dot product of two vectors, as a loop (the same reason)
     cross3                    the cross product of 3-vectors
     copy_into, add_into       dst[:] = src and dst += src for vectors, without numba's slice assignment (see there)
     half_way_rotation         the principal square root of a rotation (half the angle)
@@ -63,6 +64,16 @@ def matTvec(A: Mat, x: Vec) -> Vec:
         for i in range(m):
             out[i] += A[k, i] * xk
     return out
+
+
+@njit(cache=True)
+def dot(a: Vec, b: Vec) -> float:
+    """a . b for vectors of one length, as a loop (see matmul: numba's ``@`` on vectors calls BLAS, and
+    its wrapper compiles in every process that first uses it, a second on a first start)."""
+    acc = 0.0
+    for k in range(a.shape[0]):
+        acc += a[k] * b[k]
+    return acc
 
 
 @njit(cache=True)
@@ -187,12 +198,12 @@ def damped_pinv_solve(J: Mat, b: Vec, sigma_min: float = SIGMA_MIN) -> Vec:
     Returns:
         x (n,).
     """
-    b = np.ascontiguousarray(b)  # for U.T @ b; np.linalg reads J in any layout (it copies it for LAPACK)
+    b = np.ascontiguousarray(b)  # np.linalg reads J in any layout (it copies it for LAPACK)
     if J.shape[0] == J.shape[1]:
         x = lu_solve(J, b)
-        if sigma_min * sigma_min * (x @ x) <= b @ b:  # NaN fails this test too
+        if sigma_min * sigma_min * dot(x, x) <= dot(b, b):  # NaN fails this test too
             return x
     U, s, Vt = np.linalg.svd(J, full_matrices=False)
     s_last = s[-1]
     lam2 = 0.0 if s_last >= sigma_min else (1.0 - (s_last / sigma_min) ** 2) * sigma_min**2
-    return Vt.T @ ((s / (s * s + lam2)) * (U.T @ b))
+    return matTvec(Vt, (s / (s * s + lam2)) * matTvec(U, b))  # V diag(...) U^T b

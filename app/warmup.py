@@ -9,10 +9,12 @@ which the loop process then loads it in a second. Nothing of the stand-in is use
 
 numba compiles one function at a time, so :class:`TickCompiler` uses both cores: one process compiles
 the law's terms built on the damped pseudo-inverse (:func:`compile_solver_terms`, numba's LAPACK
-wrappers under them) and the plant's (:func:`compile_plant_terms`), the other the task kinematics, the
-law's small terms and the orientation hold (:func:`compile_kinematics`, :func:`compile_small_terms`,
-:func:`compile_hold_term`), waits for the first, and then runs :func:`compile_live_tick`, which finds
-every callee in the cache and compiles the tick's own body. Each numba function has cache files of its
+wrappers under them), the orientation hold (:func:`compile_hold_term`) and the plant's terms
+(:func:`compile_plant_terms`), the other the task kinematics, the law's small terms and the speed
+checks (:func:`compile_kinematics`, :func:`compile_small_terms`, :func:`compile_speed_checks`), then runs
+:func:`compile_live_tick`, which waits for the first part once its rig stands, finds every callee in the
+cache and compiles the tick's own body. The split keeps the first busy until the second reaches the
+tick, the one step that nothing runs beside (about a quarter of the whole). Each numba function has cache files of its
 own, and no function is compiled by both parts. The CMP's learning, in the server's process, uses the
 same kinematics and pseudo-inverse: it waits for them (:meth:`TickCompiler.wait_for_kinematics`) and
 loads them from the cache instead of compiling them a third time beside the two processes.
@@ -96,8 +98,8 @@ def compile_solver_terms(on_pseudo_inverse: Callable[[], object] = lambda: None)
 
 
 def compile_hold_term() -> None:
-    """The orientation hold tau_hold (a user of damped_pinv_solve, which it loads from the cache once the
-    solvers' part put it there: the tick's part compiles it, for balance)."""
+    """The orientation hold tau_hold (a user of damped_pinv_solve: the solvers' part compiles it after
+    that, while the tick's part compiles the kinematics and the small terms)."""
     from app.control.laws import orientation_hold_torque
     from app.linalg import SIGMA_MIN
 
@@ -158,16 +160,24 @@ def compile_small_terms() -> None:
 
 
 def compile_plant_terms() -> None:
-    """The plant's and the rig's compiled functions: a drag spring on body 1, a push, the live speed check."""
-    from app.rig import joint_over_limit, spring_forces_n
+    """The plant's and the force inputs' compiled functions: a drag spring on body 1, a push."""
+    from app.rig import spring_forces_n
     from app.sim import push_wrench
 
-    _, _, _, v, v3 = _stand_ins()
+    _, _, _, _, v3 = _stand_ins()
     xmat = np.tile(np.eye(3).ravel(), (2, 1))
     spring_forces_n(np.zeros((2, 3)), xmat, np.ones(1, int), np.zeros((1, 3)), np.ones((1, 3)), np.ones(1),
                     np.zeros(1, int), np.zeros((2, 3)), 100.0, 200.0)  # fmt: skip
     push_wrench(v3, v3, v3, np.zeros(6))
+
+
+def compile_speed_checks() -> None:
+    """The safety policies' per-tick speed checks, which the Rig's constructor looks up (compiled_for)."""
+    from app.rig import fastest_joint_speed, joint_over_limit
+
+    v = _stand_ins()[3]
     joint_over_limit(v, np.ones_like(v))
+    fastest_joint_speed(v)
 
 
 #: The package's folder: its sources name the stamp, its __pycache__ holds it when NUMBA_CACHE_DIR is not set.
@@ -213,7 +223,8 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
     if part == "solvers":
         try:
             compile_solver_terms(solver.set)
-            compile_plant_terms()  # for balance: the other part has more to do before the tick
+            compile_hold_term()  # for balance: the other part has more to do before the tick
+            compile_plant_terms()
         finally:
             solver.set()
             solver_done.set()
@@ -223,14 +234,11 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
     finally:
         kinematics.set()
     compile_small_terms()
-
-    def hold_then_wait() -> None:  # the rig stands (its context's constructor compiled): the rest
-        compile_hold_term()
-        solver_done.wait(600.0)
-
+    compile_speed_checks()
     solver.wait(600.0)  # the stand-in reference needs the pseudo-inverse (build_reference)
-    compile_live_tick(redundant, hold_then_wait)
-    leave_warm_stamp(redundant)  # every part is in the cache: the other's too (hold_then_wait waited for it)
+    # once the rig stands (its context's constructor compiled), the tick waits for the other part's terms
+    compile_live_tick(redundant, lambda: solver_done.wait(600.0))
+    leave_warm_stamp(redundant)  # every part is in the cache: the other's too (the tick waited for it)
 
 
 @dataclass

@@ -3,6 +3,7 @@ recovered by one request, health's tick age is the loop's word, and a start is n
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import signal
 import threading
@@ -13,7 +14,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from inprocess import tick_until_answered
-from serving import came_true
+from serving import HANG_S, came_true
 
 import app.server.remote as remote_module
 from app.cmp.store import cmp_filename
@@ -29,7 +30,7 @@ from app.server.state import ServerState
 DIE_ONCE = "loop-thread-dies-once"
 
 
-def child_whose_loop_thread_dies(spec: Any, commands: Any, out: Any, beat: Any) -> None:
+def child_whose_loop_thread_dies(spec: Any, commands: Any, out: Any, beat: Any, gate: Any) -> None:
     """The loop process, except that (once, while a marker file exists) its loop thread returns after
     500 ticks: the process lives on and keeps publishing, the loop does not tick."""
     marker = Path(spec.runs_folder).parent / DIE_ONCE
@@ -44,13 +45,68 @@ def child_whose_loop_thread_dies(spec: Any, commands: Any, out: Any, beat: Any) 
             real_run(self)
 
         LiveSession._run = run_then_end  # type: ignore[method-assign]
-    remote_module._child(spec, commands, out, beat)
+    remote_module._child(spec, commands, out, beat, gate)
 
 
-def supervised(robot: Robot, short_cmp: Any, folder: Path) -> SessionProcess:
+def supervised(robot: Robot, short_cmp: Any, folder: Path, gate: Any = None) -> SessionProcess:
     path = folder / cmp_filename(2.5, False)
     short_cmp[0].save(path)
-    return SessionProcess(robot, path, RunStore(folder / "runs"))
+    return SessionProcess(robot, path, RunStore(folder / "runs"), gate=gate)
+
+
+GATE_REACHED = "gate-reached"
+
+
+class NotingGate:
+    """A child's gate that leaves a marker file once the child waits at it (it has imported, built its
+    robot and loaded the CMP by then)."""
+
+    def __init__(self, gate: Any, marker: Path) -> None:
+        self.gate, self.marker = gate, marker
+
+    def wait(self, timeout_s: float) -> bool:
+        self.marker.touch()
+        return bool(self.gate.wait(timeout_s))
+
+
+def child_noting_its_gate(spec: Any, commands: Any, out: Any, beat: Any, gate: Any) -> None:
+    remote_module._child(spec, commands, out, beat, NotingGate(gate, Path(spec.runs_folder).parent / GATE_REACHED))
+
+
+@pytest.mark.slow
+def test_a_child_launched_behind_its_gate_builds_no_rig_until_the_gate_opens(  # type: ignore[no-untyped-def]
+    robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """serve launches the loop process while the law still compiles (app.server.app.run_session): the child
+    loads what it can and waits, and ticks once the gate opens."""
+    monkeypatch.setattr(remote_module, "_child", child_noting_its_gate)  # spawned by reference
+    gate = mp.get_context("spawn").Event()
+    proc = supervised(robot, short_cmp, tmp_path, gate)
+    proc.launch()
+    try:
+        assert came_true(lambda: (tmp_path / GATE_REACHED).exists()), "the child never reached its gate"
+        # a window in which a child that ignored its gate would tick (a busy machine can only hide that)
+        assert not came_true(lambda: proc._beat.ticks > 0, 2.0), "the child ticked behind a closed gate"
+        assert not proc.health().ready and proc.pid is not None
+        gate.set()
+        proc.wait_started(HANG_S)
+        assert came_true(lambda: proc.snapshot().tick > 0 and proc.health().ready), proc.health()
+    finally:
+        proc.stop()
+
+
+@pytest.mark.slow
+def test_a_child_waiting_at_its_gate_ends_when_the_session_stops(  # type: ignore[no-untyped-def]
+    robot: Robot, short_cmp, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A server stopped during a first start's compilation stops its gated loop process with it."""
+    monkeypatch.setattr(remote_module, "_child", child_noting_its_gate)
+    proc = supervised(robot, short_cmp, tmp_path, mp.get_context("spawn").Event())
+    proc.launch()
+    assert came_true(lambda: (tmp_path / GATE_REACHED).exists()), "the child never reached its gate"
+    child = proc._proc
+    proc.stop()
+    assert child is not None and not child.is_alive()
 
 
 @pytest.mark.slow

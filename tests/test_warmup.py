@@ -86,10 +86,12 @@ def test_a_session_after_the_warm_up_compiles_none_of_the_law(data_copy: Path) -
 
 #: Runs the live tick with control_tick replaced by an uncached copy of it (so that numba types its body
 #: and asks every callee for its version), then app.warmup's parts (what TickCompiler's two processes
-#: compile before the tick). Prints every version of our functions the parts then asked for that the
-#: tick had not: [module, name, types] each.
+#: compile before the tick). Prints the versions of our functions that this process then has for a literal
+#: argument ([name, types] each), then every version the parts asked for that the tick had not: [module,
+#: name, types] each.
 PARTS_SCRIPT = """
 import json
+import sys
 from numba import njit
 from numba.core import dispatcher
 import app.control.controller as controller
@@ -111,7 +113,17 @@ warmup.compile_solver_terms()
 warmup.compile_kinematics()
 warmup.compile_small_terms()
 warmup.compile_plant_terms()
+warmup.compile_speed_checks()
 warmup.compile_hold_term()
+compiled = {  # every compiled function of the package that this process has (loaded or compiled)
+    id(d): d for name, module in list(sys.modules.items()) if name.startswith("app.")
+    for d in vars(module).values() if isinstance(d, dispatcher.Dispatcher)
+}
+literal = [  # a version for a literal argument (say tcp_from_joint(J, 0, ...)) is compiled besides the int64 one
+    [d.py_func.__qualname__, str(sig)] for d in compiled.values() for sig in d.signatures
+    if any("Literal" in str(t) for t in sig)
+]
+print(json.dumps(literal))
 print(json.dumps(new))
 """
 
@@ -123,9 +135,10 @@ def test_the_warm_up_parts_build_only_versions_the_tick_uses() -> None:
     out = subprocess.run(
         [sys.executable, "-c", PARTS_SCRIPT], cwd=REPO, check=True, timeout=HANG_S, capture_output=True, text=True
     )
-    new = json.loads(out.stdout.strip().splitlines()[-1])
+    *_, literal, new = (json.loads(line) for line in out.stdout.strip().splitlines())
     learning = ["app.kinematics", "desired_task_velocity"]  # the CMP learning's (solve_ik_trajectory), not the tick's
     assert [v[:2] for v in new] == [learning], f"the parts built versions the tick does not use: {new}"
+    assert literal == [], f"the tick compiled versions of its own for literal arguments: {literal}"
 
 
 def test_a_stamp_names_the_source_tree_the_arms_and_the_cache_folder(

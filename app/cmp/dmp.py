@@ -29,7 +29,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-import scipy.signal
 
 from app.errors import InputError
 
@@ -361,6 +360,8 @@ def rollout_dmp(params: DMPParams, t_s: np.ndarray, substeps: int = 10) -> tuple
     den = np.array([1.0, -a1, -a2])
     num = np.array([1.0])
     u = hh * hh * (az * bz * g[None, :] + f)
+    import scipy.signal  # here, not at the top: a second of import, which processes that roll out no DMP skip
+
     zi = np.stack([scipy.signal.lfiltic(num, den, [y0[j], y0[j]]) for j in range(d)], axis=1)
     y_fine = np.empty((n_steps + 1, d))
     y_fine[0] = y0

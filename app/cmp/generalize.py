@@ -22,14 +22,15 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-from sklearn.exceptions import ConvergenceWarning
-from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
 from app.cmp.primitive import CMP
 from app.errors import InputError
+
+if TYPE_CHECKING:
+    from sklearn.gaussian_process import GaussianProcessRegressor
 
 DEFAULT_MARGIN = 0.1
 """Allowed extrapolation beyond the learned load range, as a fraction of the range's width [-]."""
@@ -126,6 +127,12 @@ class CMPGeneralizer:
         x_scale = float(np.std(loads))
         x = ((loads - x_mean) / x_scale)[:, None]
         y = np.stack([c.weights_vector() for c in items])
+
+        # scikit-learn here, not at the top: a second of import, which every process that imports app.cmp would
+        # pay (the control loop's, the compiler's), and only a fit needs it
+        from sklearn.exceptions import ConvergenceWarning
+        from sklearn.gaussian_process import GaussianProcessRegressor
+        from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
         signal = ConstantKernel(1.0, (1e-3, 1e3)) * RBF(length_scale=1.0, length_scale_bounds=(1e-1, 1e1))
         kernel = signal + WhiteKernel(noise_level=1e-6, noise_level_bounds=(1e-10, 1e-1))

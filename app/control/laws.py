@@ -41,6 +41,7 @@ from app.kinematics import (
     copy_into,
     cross3,
     damped_pinv_solve,
+    dot,
     matTvec,
     matvec,
     task_error,
@@ -236,8 +237,9 @@ def displacement_translation(J_from: np.ndarray, J_to: np.ndarray, f_from: np.nd
     J_p_from = np.ascontiguousarray(J_from[:3])
     J_p_to = np.ascontiguousarray(J_to[:3])
     tau = damped_pinv_solve(J_p_to, matvec(J_p_from, matTvec(J_p_from, f_from)), DISPLACEMENT_SIGMA_MIN_M)
-    cap = DISPLACEMENT_GAIN_MAX * np.linalg.norm(matTvec(J_p_to, f_from))
-    norm = np.linalg.norm(tau)
+    tau_copy = matTvec(J_p_to, f_from)
+    cap = DISPLACEMENT_GAIN_MAX * np.sqrt(dot(tau_copy, tau_copy))
+    norm = np.sqrt(dot(tau, tau))
     return tau * (cap / norm) if norm > cap else tau
 
 
@@ -255,8 +257,8 @@ def tcp_force_estimate(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) ->
 @njit(cache=True)
 def swing_component(v: np.ndarray, r: np.ndarray) -> np.ndarray:
     """The part of a rotation vector v that swings the direction r: v without its component along r."""
-    u = r / np.linalg.norm(r)
-    return v - u * (u @ v)
+    u = r / np.sqrt(dot(r, r))
+    return v - u * dot(u, v)
 
 
 @njit(cache=True)
@@ -278,7 +280,7 @@ def level_torque(J_i: np.ndarray, m: np.ndarray, sigma_min: float) -> np.ndarray
     tau = matTvec(np.ascontiguousarray(J_i[3:]), m)
     J_p = np.ascontiguousarray(J_i[:3])
     tau = tau - matTvec(J_p, damped_pinv_solve(np.ascontiguousarray(J_p.T), tau, sigma_min))
-    norm = np.linalg.norm(tau)
+    norm = np.sqrt(dot(tau, tau))
     return tau * (HOLD_TAU_MAX_NM / norm) if norm > HOLD_TAU_MAX_NM else tau
 
 
@@ -378,7 +380,7 @@ def nullspace_posture_torque(
 @njit(cache=True)
 def load_lever(F: np.ndarray, m: np.ndarray) -> np.ndarray:
     """The lever r (perpendicular to F) with m = r x F: r = F x m / |F|^2 [m]; 0 for a negligible F."""
-    f2 = F @ F
+    f2 = dot(F, F)
     return np.zeros(3) if f2 < 1e-6 else cross3(F, m) / f2
 
 
@@ -520,7 +522,9 @@ def control_tick(
     p_joint_1, R_joint_1, p_local_1, R_local_1 = rigid.p_joint_1, rigid.R_joint_1, rigid.p_local_1, rigid.R_local_1
     p_joint_2, R_joint_2, p_local_2, R_local_2 = rigid.p_joint_2, rigid.R_joint_2, rigid.p_local_2, rigid.R_local_2
     M = np.ascontiguousarray(M)
-    tcp_1 = tcp_from_joint(J_world, 0, n, p_joint_1, R_joint_1, p_local_1, R_local_1)
+    # arm 1's first column as 0 * n, an int64 like arm 2's n: for the literal 0 numba would compile a version
+    # of tcp_from_joint of its own, on a first start's critical path (the warm-up compiles the int64 one)
+    tcp_1 = tcp_from_joint(J_world, 0 * n, n, p_joint_1, R_joint_1, p_local_1, R_local_1)
     tcp_2 = tcp_from_joint(J_world, n, n, p_joint_2, R_joint_2, p_local_2, R_local_2)
     J_1, J_2 = tcp_1.J, tcp_2.J
     pose = task_pose(tcp_1, tcp_2)

@@ -10,6 +10,7 @@ The scene server (viser) listens on loopback only; the main port proxies it unde
 from __future__ import annotations
 
 import logging
+import multiprocessing as mp
 import os
 import secrets
 import signal
@@ -165,20 +166,30 @@ def run_session(
             bar[0].close()
         state.learning_progress = 1.0
         state.extra["cmp_file"] = path.name
-        if compiler.running:
-            state.doing = "compiling the control law (a first start; numba caches it)"
-            print("waiting for the control law's compilation...", flush=True)
-        outcome = "ready" if compiler.wait() else "not compiled ahead: the loop compiles it"
+        session: SessionAPI
+        remote: SessionProcess | None = None
+        if not in_process:  # the loop gets a process (and a core) of its own: the web threads cannot stall it
+            # launched now: it imports and loads the CMP while the law still compiles, and builds its rigs
+            # (whose first tick loads the law from numba's cache) once the gate opens, when that ended
+            gate = mp.get_context("spawn").Event()
+            remote = SessionProcess(robot, path, state.runs, state.runs.limits, compare, gate=gate)
+            remote.launch()
+        try:
+            if compiler.running:
+                state.doing = "compiling the control law (a first start; numba caches it)"
+                print("waiting for the control law's compilation...", flush=True)
+            outcome = "ready" if compiler.wait() else "not compiled ahead: the loop compiles it"
+        finally:
+            if remote is not None:
+                gate.set()
         print(f"control law {outcome} after {compiler.elapsed_s():.1f} s", flush=True)
         state.doing = "starting the control loop"
-        session: SessionAPI
-        if in_process:
+        if remote is None:
             live = LiveSession(robot, cmp, state.runs, compare=compare)
             live.start()
             session = live
-        else:  # the loop gets a process (and a core) of its own: the web threads cannot stall it
-            remote = SessionProcess(robot, path, state.runs, state.runs.limits, compare)
-            remote.start()
+        else:
+            remote.wait_started()
             session = remote
         with lock:
             if stopping.is_set():

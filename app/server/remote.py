@@ -140,18 +140,18 @@ class SwitchRigs:
     reason: str
 
 
-def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
+def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any) -> None:
     """The child process: load the CMP, run a LiveSession, publish its state, obey commands; the loop
-    writes its ticks into beat (shared memory, see TickBeat)."""
+    writes its ticks into beat (shared memory, see TickBeat). gate: see SessionProcess."""
     signal.signal(signal.SIGTERM, _on_sigterm)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the server stops us
     out.cancel_join_thread()  # exiting never waits for the pipe to drain
     if die_with_parent(spec.parent_pid):
-        _serve_loop(spec, commands, out, beat)
+        _serve_loop(spec, commands, out, beat, gate)
     os._exit(0)  # skip multiprocessing's exit handlers: nothing may block the exit
 
 
-def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
+def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = None) -> None:
     from app.cmp import CMP
 
     raise_priority()
@@ -159,6 +159,15 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any) -> None:
     robot = Robot(RobotConfig(redundant=spec.redundant, load_kg=spec.load_kg))
     cmp = CMP.load(spec.cmp_path, expected_model_hash=robot.model_hash)
     runs = RunStore(Path(spec.runs_folder), limits)
+    # the rigs' first tick loads the compiled law from numba's cache: on a first start, not before the
+    # server's compilation has put it there (else this process would compile it a second time beside it);
+    # meanwhile the import that the session's reference needs (its DMPs' rollout, app.cmp.dmp, imports
+    # scipy.signal on first use: a second)
+    import scipy.signal  # noqa: F401
+
+    while gate is not None and not gate.wait(PUBLISH_S):
+        if os.getppid() != parent_pid or _terminate.is_set():
+            return
     session = LiveSession(
         robot,
         cmp,
@@ -304,6 +313,10 @@ class SessionProcess:
         runs: the runs folder (the child writes, this side marks interrupted runs).
         limits: recording limits passed to the child.
         compare: compare mode's rigs (app.server.compare), empty for one rig.
+        gate: a multiprocessing Event of the spawn context, or None. The child imports, builds its robot
+            and loads the CMP at once, but builds its rigs (whose first tick loads the compiled law) only
+            once the gate is set: so on a first start the server launches it while the law still compiles
+            (app.warmup) and sets the gate when that ended, and the child's start overlaps the compilation.
     """
 
     def __init__(
@@ -313,8 +326,10 @@ class SessionProcess:
         runs: RunStore,
         limits: RunLimits | None = None,
         compare: tuple[RigSpec, ...] = (),
+        gate: Any = None,
     ) -> None:
         self.robot = robot
+        self._gate = gate
         self.runs = runs
         self.limits = limits or runs.limits
         self._cmp_path = cmp_path
@@ -356,8 +371,20 @@ class SessionProcess:
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self, timeout_s: float = 120.0) -> None:
         """Start the supervisor (it spawns the child) and wait until the first state arrived."""
+        self.launch()
+        self.wait_started(timeout_s)
+
+    def launch(self) -> None:
+        """Start the supervisor (it spawns the child), without waiting for the child's first state."""
         self._supervisor = threading.Thread(target=self._supervise, name="session-supervisor", daemon=True)
         self._supervisor.start()
+
+    def wait_started(self, timeout_s: float = 120.0) -> None:
+        """Wait until the child's first state arrived (after launch; its gate set, if it has one).
+
+        Raises:
+            RuntimeError: it did not within timeout_s (the session is stopped then).
+        """
         if not self._ready.wait(timeout_s) or self._snapshot is None:
             self.stop()
             raise RuntimeError(f"the control process did not start within {timeout_s:.0f} s")
@@ -486,6 +513,7 @@ class SessionProcess:
                 commands,
                 out,
                 beat,
+                self._gate,
             ),
             name="control-loop",
             daemon=True,
