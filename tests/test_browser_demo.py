@@ -23,7 +23,18 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import numpy as np
 import pytest
-from serving import CHROMIUM, HANG_S, REPO, UI_HANG_MS, Served, chromium, set_playing, wait_frames, wait_until
+from serving import (
+    CHROMIUM,
+    HANG_S,
+    REPO,
+    SCENE_SETTLE_FRAMES,
+    UI_HANG_MS,
+    Served,
+    chromium,
+    set_playing,
+    wait_frames,
+    wait_until,
+)
 
 from app.robot import ARMS
 from app.server.scene.meshes import HANDLE_SCALE as HANDLE_SCALE_M  # the drag handles' size [m]
@@ -91,8 +102,10 @@ def browser() -> Iterator[Browser]:
         yield b
 
 
-def open_scene(browser: Browser, server: Server, width: int, height: int) -> Page:
-    """The 3D scene in a fresh context, rendered, with the browser's pointer-down times recorded."""
+def open_scene(browser: Browser, server: Server, width: int, height: int, frames: int = SCENE_SETTLE_FRAMES) -> Page:
+    """The 3D scene in a fresh context, with the browser's pointer-down times recorded, once its panel is built
+    and it has rendered ``frames`` frames (0 for a test of the panel alone: a frame of the scene costs
+    software WebGL about half a second of CPU)."""
     context = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
     page = context.new_page()
     page.add_init_script(
@@ -102,7 +115,8 @@ def open_scene(browser: Browser, server: Server, width: int, height: int) -> Pag
     page.goto(server.scene)
     expect(page.locator("canvas").first).to_be_visible(timeout=UI_HANG_MS)
     expect(page.get_by_text("Variant:")).to_be_visible(timeout=UI_HANG_MS)  # the panel is built
-    wait_frames(page)
+    if frames > 0:
+        wait_frames(page, frames)
     return page
 
 

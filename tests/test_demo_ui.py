@@ -386,7 +386,8 @@ def test_page_and_scene_use_the_same_names(page: Page, server: Server, browser: 
     assert page.locator("#btn-compare-off").inner_text() == LABELS["compare_off"]
     from test_browser_demo import open_scene
 
-    scene = open_scene(browser, server, 1400, 900)  # type: ignore[arg-type]  # it needs .scene only
+    # the panel's buttons only: no frame of the scene needed
+    scene = open_scene(browser, server, 1400, 900, frames=0)  # type: ignore[arg-type]  # it needs .scene only
     try:
         sync_api = pytest.importorskip("playwright.sync_api")
         for key in ("pause", "step", "reset", "push", "paper_push", "compare", "compare_off"):

@@ -661,8 +661,11 @@ class SessionProcess:
 
     def _shutdown(self, proc: Any, commands: Any) -> None:
         if proc.is_alive():
-            with contextlib.suppress(queue.Full, OSError, ValueError):
-                commands.put(StopLoop(), timeout=1.0)
+            if self._published:
+                with contextlib.suppress(queue.Full, OSError, ValueError):
+                    commands.put(StopLoop(), timeout=1.0)
+            else:  # still loading, or waiting at its gate: it reads no command yet, and SIGTERM ends it as well
+                proc.terminate()
             proc.join(timeout=10.0)
             if proc.is_alive():
                 proc.kill()
