@@ -9,9 +9,9 @@ which the loop process then loads it in a second. Nothing of the stand-in is use
 
 numba compiles one function at a time, so :class:`TickCompiler` uses both cores: one process compiles
 the law's terms built on the damped pseudo-inverse (:func:`compile_solver_terms`, numba's LAPACK
-wrappers under them), the orientation hold (:func:`compile_hold_term`) and the plant's terms
-(:func:`compile_plant_terms`), the other the task kinematics, the law's small terms and the speed
-checks (:func:`compile_kinematics`, :func:`compile_small_terms`, :func:`compile_speed_checks`), then runs
+wrappers under them) and the orientation hold (:func:`compile_hold_term`), the other the task
+kinematics, the law's small terms, the speed checks and the plant's terms (:func:`compile_kinematics`,
+:func:`compile_small_terms`, :func:`compile_speed_checks`, :func:`compile_plant_terms`), then runs
 :func:`compile_live_tick`, which waits for the first part once its rig stands, finds every callee in the
 cache and compiles the tick's own body. The split keeps the first busy until the second reaches the
 tick, the one step that nothing runs beside (about a quarter of the whole). Each numba function has cache files of its
@@ -224,7 +224,6 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
         try:
             compile_solver_terms(solver.set)
             compile_hold_term()  # for balance: the other part has more to do before the tick
-            compile_plant_terms()
         finally:
             solver.set()
             solver_done.set()
@@ -235,6 +234,7 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
         kinematics.set()
     compile_small_terms()
     compile_speed_checks()
+    compile_plant_terms()
     solver.wait(600.0)  # the stand-in reference needs the pseudo-inverse (build_reference)
     # once the rig stands (its context's constructor compiled), the tick waits for the other part's terms
     compile_live_tick(redundant, lambda: solver_done.wait(600.0))

@@ -169,8 +169,10 @@ def run_session(
         session: SessionAPI
         remote: SessionProcess | None = None
         if not in_process:  # the loop gets a process (and a core) of its own: the web threads cannot stall it
-            # launched now: it imports and loads the CMP while the law still compiles, and builds its rigs
-            # (whose first tick loads the law from numba's cache) once the gate opens, when that ended
+            # launched now: it imports, loads the CMP and builds its reference while the law still compiles
+            # (the reference on the kinematics and the pseudo-inverse, waited for here, so that it loads them
+            # from numba's cache), and builds its rigs (whose first tick loads the law) once the gate opens
+            compiler.wait_for_kinematics()
             gate = mp.get_context("spawn").Event()
             remote = SessionProcess(robot, path, state.runs, state.runs.limits, compare, gate=gate)
             remote.launch()

@@ -49,7 +49,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from app.control import ControllerConfig
+from app.control import ControllerConfig, reference_from_cmp
 from app.errors import InputError
 from app.robot import ARMS, Robot, RobotConfig
 from app.server.compare import RigSpec, describe_rigs
@@ -159,12 +159,11 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
     robot = Robot(RobotConfig(redundant=spec.redundant, load_kg=spec.load_kg))
     cmp = CMP.load(spec.cmp_path, expected_model_hash=robot.model_hash)
     runs = RunStore(Path(spec.runs_folder), limits)
+    # the reference needs only the kinematics and the pseudo-inverse, which the server waited for before it
+    # launched this process: built now, while the gate may still be closed
+    reference = reference_from_cmp(robot, cmp)
     # the rigs' first tick loads the compiled law from numba's cache: on a first start, not before the
-    # server's compilation has put it there (else this process would compile it a second time beside it);
-    # meanwhile the import that the session's reference needs (its DMPs' rollout, app.cmp.dmp, imports
-    # scipy.signal on first use: a second)
-    import scipy.signal  # noqa: F401
-
+    # server's compilation has put it there (else this process would compile it a second time beside it)
     while gate is not None and not gate.wait(PUBLISH_S):
         if os.getppid() != parent_pid or _terminate.is_set():
             return
@@ -172,6 +171,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
         robot,
         cmp,
         runs,
+        reference=reference,
         limits=limits,
         beat=TickBeat(beat),
         cmp_name=Path(spec.cmp_path).stem,
@@ -313,10 +313,11 @@ class SessionProcess:
         runs: the runs folder (the child writes, this side marks interrupted runs).
         limits: recording limits passed to the child.
         compare: compare mode's rigs (app.server.compare), empty for one rig.
-        gate: a multiprocessing Event of the spawn context, or None. The child imports, builds its robot
-            and loads the CMP at once, but builds its rigs (whose first tick loads the compiled law) only
-            once the gate is set: so on a first start the server launches it while the law still compiles
-            (app.warmup) and sets the gate when that ended, and the child's start overlaps the compilation.
+        gate: a multiprocessing Event of the spawn context, or None. The child imports, builds its robot,
+            loads the CMP and builds its reference at once, but builds its rigs (whose first tick loads the
+            compiled law) only once the gate is set: so on a first start the server launches it while the law
+            still compiles (app.warmup) and sets the gate when that ended, and the child's start overlaps the
+            compilation.
     """
 
     def __init__(
