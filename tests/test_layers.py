@@ -7,6 +7,7 @@ and inside functions included: a type-only or a late import still ties two modul
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 import pytest
@@ -138,11 +139,18 @@ def test_no_import_cycles() -> None:
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
 
-@pytest.mark.parametrize("module", sorted(all_modules()))
+@functools.cache
+def package_graph() -> dict[str, set[str]]:
+    """all_modules() of the package, read once for the module's tests (each parse of every file took 0.5 s,
+    once per parametrized case)."""
+    return all_modules()
+
+
+@pytest.mark.parametrize("module", sorted(package_graph()))
 def test_no_module_imports_a_layer_above_its_own(module: str) -> None:
     if module in FACES:
         return
-    graph = all_modules()
+    graph = package_graph()
     upward = sorted(m for m in graph[module] if m not in FACES and layer_of(m) > layer_of(module))
     assert not upward, f"{module} (layer {layer_of(module)}) imports upward: " + ", ".join(
         f"{m} (layer {layer_of(m)})" for m in upward
