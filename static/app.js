@@ -287,7 +287,11 @@
       bar.hidden = true;
       ui.ready = false;
     } else if (h.status === "learning" || h.status === "starting") {
-      setStatus("learning", `learning the CMP… ${Math.round(100 * h.learning_progress)} %`);
+      // once the CMP is learned, health's reason says what the server does until the loop runs (a first
+      // start compiles the control law for a while)
+      const doing = (h.reason || "").replace(/^the live session is not ready: /, "");
+      const learned = h.learning_progress >= 1 && doing !== "" && doing !== h.status;
+      setStatus("learning", learned ? `${doing}…` : `learning the CMP… ${Math.round(100 * h.learning_progress)} %`);
       bar.hidden = false;
       bar.value = h.learning_progress;
       ui.ready = false;

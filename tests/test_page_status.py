@@ -29,6 +29,13 @@ HEALTH: dict[str, Any] = {
 }
 CASES = [
     ("learning", "absent", "the live session is not ready: learning", "learning the CMP"),
+    # the CMP learned, the law still compiling (a first start): what health says the server does
+    (
+        "learning",
+        "absent",
+        "the live session is not ready: compiling the control law (a first start; numba caches it)",
+        "compiling the control law (a first start",
+    ),
     ("stalled", "stalled", "the control loop has not ticked for 0.8 s", "stalled: the control loop has not ticked"),
     ("restarting", "restarting", "the loop process died; restarting it (2 of 3)", "restarting: the loop process died"),
     ("error", "failed", "the loop failed 3 times; POST /api/control restart", "error: the loop failed 3 times"),

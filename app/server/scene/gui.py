@@ -574,8 +574,11 @@ class SceneGui:
         if st.status == "error":
             return f"**Error:** {st.error or 'unknown'}"
         if st.session is None:
-            progress = 100 * st.learning_progress
-            return f"**{st.status}**: learning the CMP, {progress:.0f} %. The scene appears when it is ready."
+            if st.learning_progress < 1.0 or not st.doing:
+                progress = 100 * st.learning_progress
+                return f"**{st.status}**: learning the CMP, {progress:.0f} %. The scene appears when it is ready."
+            # the CMP is there: what the server does until the loop runs (compiling the law, starting the loop)
+            return f"**{st.status}**: {st.doing}. The scene appears when it is ready."
         health = st.session.health()
         if not health.ready:
             return f"**{health.state}**: {health.reason}"
