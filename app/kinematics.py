@@ -184,13 +184,18 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
 
 
 @njit(cache=True)
-def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
-    """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad]."""
-    e = np.empty(12)
+def task_error_into(e: Vec, pose: TaskPose, target: TaskTarget) -> None:
+    """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad], written into e."""
     copy_into(e[0:3], target.p_absd - pose.p_abs)
     copy_into(e[3:6], orientation_error(pose.R_abs, target.R_absd))
     copy_into(e[6:9], matvec(pose.R_abs, target.p_reld_abs) - pose.p_rel)
     copy_into(e[9:12], matvec(pose.R_1, orientation_error(pose.R_rel, target.R_reld)))
+
+
+def task_error(pose: TaskPose, target: TaskTarget) -> Vec:
+    """task_error_into for Python callers: e (12,) in a new array."""
+    e = np.empty(12)
+    task_error_into(e, pose, target)
     return e
 
 

@@ -1,6 +1,7 @@
 """Small dense linear algebra and SO(3) helpers, compiled with numba (below kinematics, the plant and the law).
 
     matmul, matvec, matTvec   products of small matrices as loops (no BLAS call per product)
+    matvec_into, matTvec_into the same products written into a given array (no allocation)
     dot                       the dot product of two vectors, as a loop (the same reason)
     cross3                    the cross product of 3-vectors
     copy_into, add_into       dst[:] = src and dst += src for vectors, without numba's slice assignment (see there)
@@ -44,26 +45,40 @@ def matmul(A: Mat, B: Mat) -> Mat:
 @njit(cache=True)
 def matvec(A: Mat, x: Vec) -> Vec:
     """A x for a small dense matrix (see matmul)."""
+    out = np.empty(A.shape[0])
+    matvec_into(out, A, x)
+    return out
+
+
+@njit(cache=True)
+def matvec_into(out: Vec, A: Mat, x: Vec) -> None:
+    """out = A x, written into out (a view into a bigger array, say): no array allocated (see matmul)."""
     n, m = A.shape
-    out = np.zeros(n)
     for i in range(n):
         acc = 0.0
         for k in range(m):
             acc += A[i, k] * x[k]
         out[i] = acc
-    return out
 
 
 @njit(cache=True)
 def matTvec(A: Mat, x: Vec) -> Vec:
     """A^T x for a small dense matrix (see matmul)."""
+    out = np.empty(A.shape[1])
+    matTvec_into(out, A, x)
+    return out
+
+
+@njit(cache=True)
+def matTvec_into(out: Vec, A: Mat, x: Vec) -> None:
+    """out = A^T x, written into out (see matvec_into)."""
     n, m = A.shape
-    out = np.zeros(m)
+    for i in range(m):
+        out[i] = 0.0
     for k in range(n):
         xk = x[k]
         for i in range(m):
             out[i] += A[k, i] * xk
-    return out
 
 
 @njit(cache=True)

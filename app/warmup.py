@@ -113,7 +113,7 @@ def compile_kinematics() -> None:
         TaskTarget,
         TcpState,
         desired_task_velocity,
-        task_error,
+        task_error_into,
         task_jacobian,
         task_pose,
         tcp_from_joint,
@@ -127,36 +127,39 @@ def compile_kinematics() -> None:
     pose = task_pose(tcp, tcp._replace(J=J_2))
     task_jacobian(J_1, J_2)
     target = TaskTarget(v3, np.eye(3), v3, np.eye(3), np.zeros(6), v3, v3)
-    task_error(pose, target)
+    task_error_into(np.zeros((1, 12))[0], pose, target)
     desired_task_velocity(pose, target)
 
 
 def compile_small_terms() -> None:
-    """Part two, then: the law's terms that need no pseudo-inverse, called as the tick calls them."""
+    """Part two, then: the law's terms that need no pseudo-inverse, called as the tick calls them (those that
+    write into the table, into a row of one: a row's type is the tick's)."""
     from app.control.laws import (
         expected_load_torque,
         filtered_acceleration,
-        joint_impedance,
+        joint_impedance_into,
         load_lever,
-        rigid_body_torque,
-        saturate,
-        symmetric_task_torque,
-        virtual_force_translation,
+        rigid_body_torque_into,
+        saturate_into,
+        symmetric_task_torque_into,
+        virtual_force_translation_into,
     )
-    from app.linalg import copy_into
+    from app.linalg import add_into, copy_into
 
     J_1, J_2, J, v, v3 = _stand_ins()
     w = np.concatenate((v, v))
+    row = np.zeros((1, w.shape[0]))[0]
     M = J.T @ J
-    rigid_body_torque(M, w, w)
-    joint_impedance(1.0, w, w, w, w, w)
+    rigid_body_torque_into(row, M, w, w)
+    joint_impedance_into(row, 1.0, w, w, w, w, w)
     filtered_acceleration(np.zeros(1 + 2 * w.shape[0]), w, 0.5, 0.001)
-    symmetric_task_torque(J, np.ones(12), np.ones(12), np.ones(12), np.ones(12))
-    virtual_force_translation(J_1, J_2, np.ones(6), np.ones(6))
+    symmetric_task_torque_into(row, J, np.ones(12), np.ones(12), np.ones(12), np.ones(12))
+    virtual_force_translation_into(row, J_1, J_2, np.ones(6), np.ones(6))
     expected_load_torque(J_1, np.eye(3), np.ones(6), v3)
     load_lever(v3, v3)
-    saturate(w, np.ones_like(w))
-    copy_into(np.empty_like(w), w)
+    saturate_into(row, np.ones_like(w))
+    copy_into(row, w)
+    add_into(row, w)
 
 
 def compile_plant_terms() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import mujoco
 import numpy as np
 import pinocchio as pin
@@ -14,6 +16,7 @@ from app.control import (
     ControllerConfig,
     Gains,
     Reference,
+    TermsTable,
     variant_switches,
 )
 from app.control.laws import displacement_translation, expected_load_torque
@@ -160,6 +163,47 @@ def test_torque_commands_respect_the_lwr4_limits(robot: Robot, short_reference: 
     ref = short_reference
     c = Controller(robot, ref).step(0.0, ref.q_d[0] + 1.0, np.zeros(robot.n_q), np.zeros(robot.n_q))
     assert c.saturated and np.all(np.abs(c.tau_u) <= robot.tau_max_nm)
+
+
+def test_saturate_into_clamps_in_place_and_a_nan_stays_and_counts() -> None:
+    from app.control.laws import saturate_into
+
+    limit = np.array([1.0, 2.0, 3.0])
+    tau = np.array([0.5, -2.5, 3.0])
+    assert saturate_into(tau, limit) and tau.tolist() == [0.5, -2.0, 3.0]
+    tau = np.array([0.5, -1.5, -3.0])
+    assert not saturate_into(tau, limit) and tau.tolist() == [0.5, -1.5, -3.0]
+    tau = np.array([np.nan, 0.0, 0.0])
+    assert saturate_into(tau, limit) and np.isnan(tau[0])
+
+
+@pytest.mark.parametrize(
+    "variant, translation, hold",
+    [("entire", "force", False), ("entire", "aligned", True), ("entire", "displacement", False),
+     ("biman", "force", True), ("none", "force", False)],
+)  # fmt: skip
+def test_a_tick_writes_every_term_of_its_row_whatever_the_row_held(
+    robot: Robot, short_reference: Reference, variant: str, translation: str, hold: bool
+) -> None:
+    """The tick writes each term into its row in place: a row full of NaN before gives the row a zeroed one does."""
+    ref = short_reference
+    base = ControllerConfig(vft_translation=translation).with_variant(variant)
+    config = replace(base, switches=base.switches._replace(tau_hold=hold))
+    rows = []
+    for fill in (0.0, np.nan):
+        c = Controller(robot, ref, config)
+        table = TermsTable.zeros(3, robot.n_q)
+        for column in table[:-1]:
+            column[:] = fill
+        rng = np.random.default_rng(7)
+        for k in range(3):
+            q = ref.q_d[k] + 0.01 * rng.standard_normal(robot.n_q)
+            qd, tau = 0.1 * rng.standard_normal(robot.n_q), rng.standard_normal(robot.n_q)
+            c.step_into(table, k, k * ref.dt_s, q, qd, tau)
+        rows.append(table)
+    for name, zeroed, stale in zip(TermsTable._fields, *rows, strict=True):
+        np.testing.assert_array_equal(stale, zeroed, err_msg=name)
+    assert np.all(np.isfinite(rows[1].tau_u))
 
 
 def test_a_state_of_the_wrong_shape_is_refused(robot: Robot, short_reference: Reference) -> None:

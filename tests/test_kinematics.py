@@ -175,6 +175,19 @@ def test_the_compiled_small_products_equal_numpys(rng: np.random.Generator) -> N
         np.testing.assert_allclose(matmul(A.T, A), A.T @ A, rtol=1e-13, atol=1e-13)  # a transposed view
 
 
+def test_the_products_into_a_row_write_that_row_only_even_over_stale_values(rng: np.random.Generator) -> None:
+    from app.linalg import matTvec_into, matvec_into
+
+    A = rng.normal(size=(6, 7))
+    x, y = rng.normal(size=7), rng.normal(size=6)
+    table = np.full((3, 7), 5.0)  # stale values: matTvec_into must not add to them
+    matTvec_into(table[1], A, y)
+    np.testing.assert_allclose(table[1], A.T @ y, rtol=1e-13, atol=1e-13)
+    matvec_into(table[2, :6], A, x)
+    np.testing.assert_allclose(table[2, :6], A @ x, rtol=1e-13, atol=1e-13)
+    assert np.all(table[0] == 5.0) and table[2, 6] == 5.0
+
+
 def test_copy_into_writes_a_row_of_a_table_and_refuses_another_length(rng: np.random.Generator) -> None:
     from app.linalg import copy_into
 

@@ -21,7 +21,7 @@ from app.control.laws import (
     TermsTable,
     TickContext,
     control_tick,
-    saturate,
+    saturate_into,
 )
 from app.control.reference import Reference
 from app.errors import InputError
@@ -208,5 +208,6 @@ def compiled_for(dispatcher: Any, *args: Any) -> Callable[..., Any]:
 def safety_torque(robot: Robot, pin_data: pin.Data, q: np.ndarray, qd: np.ndarray, tau_rec: np.ndarray) -> np.ndarray:
     """The safe stop: gravity of the robot, the learned load torque held, and strong joint damping [Nm]."""
     g = pin.computeGeneralizedGravity(robot.pin_model, pin_data, q)
-    tau, _ = saturate(g + tau_rec - 20.0 * qd, robot.tau_max_nm)
+    tau = g + tau_rec - 20.0 * qd
+    saturate_into(tau, robot.tau_max_nm)
     return tau

@@ -44,11 +44,12 @@ from app.kinematics import (
     dot,
     matTvec,
     matvec,
-    task_error,
+    task_error_into,
     task_jacobian,
     task_pose,
     tcp_from_joint,
 )
+from app.linalg import matTvec_into, matvec_into
 
 #: The translations' codes inside the compiled tick (their index in VFT_TRANSLATIONS).
 FORCE = VFT_TRANSLATIONS.index("force")
@@ -185,27 +186,28 @@ class TermsTable(NamedTuple):
 
 
 @njit(cache=True)
-def joint_impedance(
-    K_q: float, D_q: np.ndarray, q_d: np.ndarray, q: np.ndarray, qd_d: np.ndarray, qd: np.ndarray
-) -> np.ndarray:
-    """Eq. kuka_ctrl (without f_dyn): K_q (q_d - q) + D_q (qd_d - qd) [Nm]."""
-    return K_q * (q_d - q) + D_q * (qd_d - qd)
+def joint_impedance_into(
+    tau: np.ndarray, K_q: float, D_q: np.ndarray, q_d: np.ndarray, q: np.ndarray, qd_d: np.ndarray, qd: np.ndarray
+) -> None:
+    """Eq. kuka_ctrl (without f_dyn): tau = K_q (q_d - q) + D_q (qd_d - qd) [Nm], written into tau."""
+    for j in range(tau.shape[0]):
+        tau[j] = K_q * (q_d[j] - q[j]) + D_q[j] * (qd_d[j] - qd[j])
 
 
 @njit(cache=True)
-def rigid_body_torque(M: np.ndarray, nle: np.ndarray, qdd: np.ndarray) -> np.ndarray:
-    """The robot's inverse dynamics M(q) qdd + nle(q, qd) [Nm]: rnea, which is linear in qdd."""
-    tau = matvec(M, qdd)
-    tau += nle  # in place: one array less
-    return tau
+def rigid_body_torque_into(tau: np.ndarray, M: np.ndarray, nle: np.ndarray, qdd: np.ndarray) -> None:
+    """The robot's inverse dynamics tau = M(q) qdd + nle(q, qd) [Nm] (rnea, which is linear in qdd), into tau."""
+    matvec_into(tau, M, qdd)
+    for j in range(tau.shape[0]):
+        tau[j] += nle[j]
 
 
 @njit(cache=True)
-def symmetric_task_torque(
-    J: np.ndarray, K_task: np.ndarray, e: np.ndarray, D_task: np.ndarray, e_dot: np.ndarray
-) -> np.ndarray:
-    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q)."""
-    return matTvec(J, K_task * e + D_task * e_dot)
+def symmetric_task_torque_into(
+    tau: np.ndarray, J: np.ndarray, K_task: np.ndarray, e: np.ndarray, D_task: np.ndarray, e_dot: np.ndarray
+) -> None:
+    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q), written into tau."""
+    matTvec_into(tau, J, K_task * e + D_task * e_dot)
 
 
 @njit(cache=True)
@@ -215,9 +217,13 @@ def external_wrench(J_i: np.ndarray, dtau_i: np.ndarray, sigma_min: float) -> np
 
 
 @njit(cache=True)
-def virtual_force_translation(J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray, f_2: np.ndarray) -> np.ndarray:
-    """Eq. vft_final with our sensor sign: [J_1^T f_2; J_2^T f_1] [Nm]."""
-    return np.concatenate((matTvec(J_1, f_2), matTvec(J_2, f_1)))
+def virtual_force_translation_into(
+    tau: np.ndarray, J_1: np.ndarray, J_2: np.ndarray, f_1: np.ndarray, f_2: np.ndarray
+) -> None:
+    """Eq. vft_final with our sensor sign: tau = [J_1^T f_2; J_2^T f_1] [Nm], written into tau (2 n_arm,)."""
+    n = J_1.shape[1]
+    matTvec_into(tau[:n], J_1, f_2)
+    matTvec_into(tau[n:], J_2, f_1)
 
 
 @njit(cache=True)
@@ -402,13 +408,18 @@ def expected_load_torque(
 
 
 @njit(cache=True)
-def saturate(tau: np.ndarray, tau_max: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Clamp to the torque limits; also say whether any joint was clamped."""
-    clamped = np.minimum(np.maximum(tau, -tau_max), tau_max)
+def saturate_into(tau: np.ndarray, tau_max: np.ndarray) -> bool:
+    """Clamp tau to the torque limits, in place; whether any joint was clamped (a NaN stays NaN, and counts)."""
     changed = False
-    for j in range(tau.shape[0]):  # a loop: no array of the comparison
-        changed = changed or clamped[j] != tau[j]
-    return clamped, changed
+    for j in range(tau.shape[0]):
+        clamped = tau[j]
+        if clamped < -tau_max[j]:
+            clamped = -tau_max[j]
+        if clamped > tau_max[j]:
+            clamped = tau_max[j]
+        changed = changed or clamped != tau[j]
+        tau[j] = clamped
+    return changed
 
 
 @njit(cache=True)
@@ -531,57 +542,69 @@ def control_tick(
     J = task_jacobian(J_1, J_2)
     qdd_est = filtered_acceleration(ctx.accel_state, qd, par.accel_alpha, par.dt_s)
 
-    f_dyn = rigid_body_torque(M, nle, qdd_d) + par.damping * qd
-    tau_imp = joint_impedance(par.K_q, par.D_q, q_d, q, qd_d, qd)
-    tau_rec = tau_rec_k if par.tau_rec_on else np.zeros(2 * n)
+    # every term is written into its row of the table as it is computed (no array of its own, no copy at the end)
+    out = ctx.out
+    f_dyn, tau_imp, tau_rec = out.f_dyn[row], out.tau_impedance[row], out.tau_rec[row]
+    tau_biman, tau_vft, tau_hold = out.tau_biman[row], out.tau_vft[row], out.tau_hold[row]
+    tau_ff, tau_u, tau_expected, dtau = out.tau_ff[row], out.tau_u[row], out.tau_expected[row], out.dtau[row]
+    rigid_body_torque_into(f_dyn, M, nle, qdd_d)
+    damping = par.damping
+    for j in range(2 * n):
+        f_dyn[j] += damping[j] * qd[j]
+    joint_impedance_into(tau_imp, par.K_q, par.D_q, q_d, q, qd_d, qd)
+    if par.tau_rec_on:
+        copy_into(tau_rec, tau_rec_k)
+    else:
+        tau_rec[:] = 0.0
 
     zero = np.zeros(3)
     target = TaskTarget(p_absd, R_absd, p_reld_abs, R_reld, v_d[:6], zero, zero)
-    e = task_error(pose, target)
+    e = out.e_task[row]
+    task_error_into(e, pose, target)
     if par.tau_biman_on:
-        tau_biman = symmetric_task_torque(J, par.K_task, e, par.D_task, v_d - matvec(J, qd))
+        symmetric_task_torque_into(tau_biman, J, par.K_task, e, par.D_task, v_d - matvec(J, qd))
         if par.redundant:
-            tau_biman += nullspace_posture_torque(J, par.K_s1, par.K_q, q_d, q, par.sigma_min)
+            add_into(tau_biman, nullspace_posture_torque(J, par.K_s1, par.K_q, q_d, q, par.sigma_min))
     else:
-        tau_biman = np.zeros(2 * n)
+        tau_biman[:] = 0.0
 
     # expected link-side torque: the robot's rigid-body dynamics without its rotor inertia, at the
     # measured motion (acceleration from filtered differences of qd), plus the load
-    tau_expected = rigid_body_torque(M, nle, qdd_est) - par.armature * qdd_est
+    rigid_body_torque_into(tau_expected, M, nle, qdd_est)
+    armature = par.armature
+    for j in range(2 * n):
+        tau_expected[j] -= armature[j] * qdd_est[j]
     if par.expected_posture:
         add_into(tau_expected[:n], expected_load_torque(J_1, tcp_1.R, wrench_1, r_flange_1))
         add_into(tau_expected[n:], expected_load_torque(J_2, tcp_2.R, wrench_2, r_flange_2))
     else:
-        tau_expected += tau_rec_k
-    dtau = tau_expected - tau_measured
-    f_1 = external_wrench(J_1, np.ascontiguousarray(dtau[:n]), par.sigma_min)
-    f_2 = external_wrench(J_2, np.ascontiguousarray(dtau[n:]), par.sigma_min)
+        add_into(tau_expected, tau_rec_k)
+    for j in range(2 * n):
+        dtau[j] = tau_expected[j] - tau_measured[j]
+    dtau_1, dtau_2 = np.ascontiguousarray(dtau[:n]), np.ascontiguousarray(dtau[n:])
+    f_1 = external_wrench(J_1, dtau_1, par.sigma_min)
+    f_2 = external_wrench(J_2, dtau_2, par.sigma_min)
+    copy_into(out.wrench_est[row, 0], f_1)
+    copy_into(out.wrench_est[row, 1], f_2)
     if not par.tau_vft_on:
-        tau_vft = np.zeros(2 * n)
+        tau_vft[:] = 0.0
     elif par.translation == FORCE:
-        tau_vft = virtual_force_translation(J_1, J_2, f_1, f_2)
+        virtual_force_translation_into(tau_vft, J_1, J_2, f_1, f_2)
     elif par.translation == ALIGNED:
-        tau_vft = aligned_translation(
-            J_1,
-            J_2,
-            np.ascontiguousarray(dtau[:n]),
-            np.ascontiguousarray(dtau[n:]),
-            par.sigma_min,
-            ctx.force_state,
-            par.force_alpha,
+        copy_into(
+            tau_vft, aligned_translation(J_1, J_2, dtau_1, dtau_2, par.sigma_min, ctx.force_state, par.force_alpha)
         )
     elif par.translation == DISPLACEMENT:
-        tau_vft = np.concatenate(
-            (displacement_translation(J_2, J_1, f_2[:3]), displacement_translation(J_1, J_2, f_1[:3]))
-        )
+        copy_into(tau_vft[:n], displacement_translation(J_2, J_1, f_2[:3]))
+        copy_into(tau_vft[n:], displacement_translation(J_1, J_2, f_1[:3]))
     else:  # no other code: Controller.set_config refuses unknown translations
-        tau_vft = np.zeros(2 * n)
+        tau_vft[:] = 0.0
 
     if par.vft_pause_arm >= 0 and par.vft_pause_from_s <= t_s < par.vft_pause_to_s:
         tau_vft[par.vft_pause_arm * n : (par.vft_pause_arm + 1) * n] = 0.0
 
     if par.tau_hold_on:
-        tau_hold = orientation_hold_torque(
+        tau_hold_terms = orientation_hold_torque(
             J_1,
             J_2,
             np.ascontiguousarray(e[3:6]),
@@ -591,25 +614,14 @@ def control_tick(
             matvec(pose.R_abs, p_reld_abs),
             par.sigma_min,
         )
+        copy_into(tau_hold, tau_hold_terms)
     else:
-        tau_hold = np.zeros(2 * n)
+        tau_hold[:] = 0.0
 
-    tau_ff = tau_rec + tau_biman + tau_vft + tau_hold
-    tau_u, saturated = saturate(tau_imp + f_dyn + tau_ff, par.tau_max)
-    # (copy_into, not slice assignments: see there)
-    copy_into(ctx.out.tau_u[row], tau_u)
-    copy_into(ctx.out.tau_impedance[row], tau_imp)
-    copy_into(ctx.out.f_dyn[row], f_dyn)
-    copy_into(ctx.out.tau_rec[row], tau_rec)
-    copy_into(ctx.out.tau_biman[row], tau_biman)
-    copy_into(ctx.out.tau_vft[row], tau_vft)
-    copy_into(ctx.out.tau_hold[row], tau_hold)
-    copy_into(ctx.out.tau_ff[row], tau_ff)
-    copy_into(ctx.out.tau_expected[row], tau_expected)
-    copy_into(ctx.out.dtau[row], dtau)
-    copy_into(ctx.out.wrench_est[row, 0], f_1)
-    copy_into(ctx.out.wrench_est[row, 1], f_2)
-    copy_into(ctx.out.e_task[row], e)
-    copy_into(ctx.out.q_d[row], q_d)
-    ctx.out.saturated[row] = saturated
+    for j in range(2 * n):
+        tau_ff[j] = tau_rec[j] + tau_biman[j] + tau_vft[j] + tau_hold[j]
+        tau_u[j] = tau_imp[j] + f_dyn[j] + tau_ff[j]
+    saturated = saturate_into(tau_u, par.tau_max)
+    copy_into(out.q_d[row], q_d)
+    out.saturated[row] = saturated
     return saturated
