@@ -14,9 +14,11 @@ describes the state the step started from: one tick old, as a sampled sensor wou
 from __future__ import annotations
 
 import copy
+import ctypes
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import mujoco
@@ -142,6 +144,31 @@ def strided_view(array: np.ndarray, index: np.ndarray | list[int], what: str) ->
     return array[int(index[0]) : int(index[-1]) + 1 : step]
 
 
+def gil_holding_mj_step() -> Callable[[int, int], None] | None:
+    """MuJoCo's own C ``mj_step`` from the library its bindings loaded, called through ``ctypes.PyDLL``,
+    which keeps the GIL during the call (None if the library is not found; the plant then calls
+    ``mujoco.mj_step``).
+
+    The bindings' ``mujoco.mj_step`` releases the GIL for the step. In the loop process that cost the
+    1 kHz thread a switch interval (5 ms) per step whenever another thread of it had Python to run:
+    each of its steps handed the GIL to the publishing thread, and waited for it back (measured: 10 us a
+    step alone, 5.2 ms a step beside a thread busy in Python). The step is 10 us of C: holding the GIL for
+    it costs the other threads nothing they notice. Called with the addresses of an MjModel and an MjData.
+    """
+    for lib in sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*")):
+        try:
+            step = ctypes.PyDLL(str(lib)).mj_step
+        except (OSError, AttributeError):
+            continue
+        step.argtypes, step.restype = [ctypes.c_void_p, ctypes.c_void_p], None
+        return step  # type: ignore[no-any-return]
+    return None
+
+
+#: See gil_holding_mj_step.
+MJ_STEP_HOLDING_GIL = gil_holding_mj_step()
+
+
 class Plant:
     """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time with ``mj_step``."""
 
@@ -149,6 +176,7 @@ class Plant:
         self.robot = robot
         self.model = robot.mj_model
         self.data = mujoco.MjData(self.model)
+        self._addresses = (self.model._address, self.data._address)  # for MJ_STEP_HOLDING_GIL
         self.sensor = sensor or SensorConfig()
         self.dt_s = float(self.model.opt.timestep)
         m, d = self.model, self.data
@@ -299,6 +327,7 @@ class Plant:
                 raise InputError("this model was built without payloads (load 0 kg): no load can be set") from None
         if self.model is built:
             self.model = copy.deepcopy(built)
+            self._addresses = (self.model._address, self.data._address)
         for b in ids:
             self.model.body_mass[b] = kg
             self.model.body_inertia[b] = built.body_inertia[b] * (kg / built.body_mass[b])
@@ -380,7 +409,10 @@ class Plant:
         if self._pushing or self._pushed:
             self._apply_pushes()
             self._pushed = self._pushing
-        mujoco.mj_step(self.model, d)
+        if MJ_STEP_HOLDING_GIL is None:
+            mujoco.mj_step(self.model, d)
+        else:
+            MJ_STEP_HOLDING_GIL(self._addresses[0], self._addresses[1])
         # MuJoCo warns (and resets the state) on a non-finite or huge command, velocity, position or
         # acceleration; this plant has no contacts, so any warning at all is a fault
         warned = self._warning_counts.tobytes()  # comparing bytes is the cheapest test for any change

@@ -93,3 +93,33 @@ def test_viser_buffers_made_after_install_have_loop_safe_events() -> None:
         assert buffer.message_event is not buffer.flush_event
     finally:
         loop.close()
+
+
+def test_freezing_the_long_lived_objects_frees_the_garbage_first_and_a_thaw_frees_what_froze() -> None:
+    """freeze_long_lived: cyclic garbage made before it is collected, what lives is frozen (out of the
+    collector's scans), and with thaw_first a frozen cycle that became garbage since is collected too."""
+    import gc
+    import weakref
+
+    from app.server.pacing import freeze_long_lived
+
+    class Node:
+        def __init__(self) -> None:
+            self.me = self
+
+    def cycle() -> weakref.ref[Node]:
+        return weakref.ref(Node())  # the Node keeps itself alive: only a collection frees it
+
+    try:
+        dropped = cycle()
+        kept = Node()
+        freeze_long_lived()
+        assert dropped() is None and gc.get_freeze_count() > 0
+        frozen = weakref.ref(kept)
+        del kept
+        gc.collect()
+        assert frozen() is not None  # frozen: the collector no longer looks at it
+        freeze_long_lived(thaw_first=True)
+        assert frozen() is None
+    finally:
+        gc.unfreeze()

@@ -172,3 +172,51 @@ def test_bad_point_forces_are_refused_and_a_good_one_acts_on_its_arm(robot: Robo
     assert not plant.push_force_n("right").any()
     plant.step(plant.data.qfrc_bias[robot.dof_ids].copy())
     np.testing.assert_array_equal(plant.data.xfrc_applied[body, :3], good_f[0])
+
+
+def test_the_plant_steps_as_the_bindings_mj_step_does_and_keeps_the_gil_meanwhile(robot: Robot) -> None:
+    """Plant.step calls MuJoCo's C mj_step holding the GIL (app.sim.gil_holding_mj_step): the same states as
+    mujoco.mj_step, bit for bit, also after set_load replaced the model, and no other thread runs during it."""
+    import sys
+    import threading
+
+    from app.sim import MJ_STEP_HOLDING_GIL
+
+    assert MJ_STEP_HOLDING_GIL is not None, "libmujoco not found beside the bindings"
+    plant = Plant(robot)
+    plant.set_load("left", 1.5)  # a copied model: its address must follow
+    data = mujoco.MjData(plant.model)
+    data.qpos[:], data.qvel[:] = plant.data.qpos, plant.data.qvel
+    tau = np.linspace(-5.0, 5.0, robot.n_q)
+    for _ in range(200):
+        plant.step(tau)
+        data.ctrl[:] = tau
+        mujoco.mj_step(plant.model, data)
+    np.testing.assert_array_equal(plant.data.qpos, data.qpos)
+    np.testing.assert_array_equal(plant.data.qvel, data.qvel)
+
+    # a thread spinning in Python runs only when this one lets go of the GIL: with a switch interval of
+    # 2 s, not during five steps that hold it (the bindings' mj_step lets go at once, and this thread
+    # then waits the 2 s for it back)
+    spins, stop = [0], threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            spins[0] += 1
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(2.0)
+    spinner = threading.Thread(target=spin, daemon=True)
+    try:
+        spinner.start()
+        while spins[0] == 0:  # let it run once, then take the GIL back (at most one interval)
+            pass
+        before = spins[0]
+        for _ in range(5):
+            plant.step(tau)
+        during = spins[0] - before
+    finally:
+        stop.set()
+        sys.setswitchinterval(interval)
+        spinner.join()
+    assert during == 0, f"another thread ran {during} loops during five steps: the step let go of the GIL"

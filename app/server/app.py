@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 from app.errors import BimanualCmpError, StorageError
 from app.robot import DEFAULT_LOAD_KG
 from app.server import STATIC_DIR
+from app.server.pacing import freeze_long_lived
 from app.server.proxy import SCENE_PATH
 from app.server.runlog import RunLimits
 from app.server.security import (
@@ -199,6 +200,7 @@ def run_session(
                 return
             state.session = session
             state.status = "running"
+        freeze_long_lived()  # what a started server holds lives as long as it (an in-process loop waits once)
         print(f"live session running ({path.name}, load {cmp.load_kg:g} kg)", flush=True)
         if compare:
             names = ", ".join(r.name for r in compare)

@@ -9,6 +9,7 @@ the supervisor go by.
 from __future__ import annotations
 
 import collections
+import gc
 import threading
 import time
 from collections.abc import Callable
@@ -42,6 +43,24 @@ SUMMARY_KEYS = (
     "rate_hz", "lag_p50_ms", "lag_p99_ms", "tick_p50_us", "tick_p99_us", "tick_cpu_p50_us", "overruns", "ticks",
     "last_tick_monotonic",
 )
+
+
+def freeze_long_lived(thaw_first: bool = False) -> None:
+    """Take every object alive now (the modules, the models, the session) out of the garbage collector's
+    generations (gc.freeze), so that its collections scan only what was made after.
+
+    A full collection in the loop process scanned about 220,000 objects for up to 126 ms with the GIL
+    held, and the 1 kHz thread waited all that time (two in a 20 s ``bench --server --compare 5``; after
+    the freeze, the longest took 8 ms). The server process freezes too once its session runs (its API
+    answers waited for its collections the same way).
+    A collection first frees what is garbage already (else it stayed frozen for good); call it while no
+    loop ticks in this process. thaw_first: make the frozen objects collectable again first (between two
+    sessions), so that the old session's reference cycles are freed too.
+    """
+    if thaw_first:
+        gc.unfreeze()
+    gc.collect()
+    gc.freeze()
 
 
 @dataclass

@@ -54,7 +54,7 @@ from app.errors import InputError
 from app.robot import ARMS, Robot, RobotConfig
 from app.server.compare import RigSpec, describe_rigs
 from app.server.lineage import die_with_parent
-from app.server.pacing import SUMMARY_KEYS
+from app.server.pacing import SUMMARY_KEYS, freeze_long_lived
 from app.server.protocol import (
     Command,
     CommandResult,
@@ -181,6 +181,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
     )
     if spec.payload_kg is not None:
         set_payload(session, spec.payload_kg)
+    freeze_long_lived()
     session.start()
     sent_event = sent_result = 0
     n = 0
@@ -260,6 +261,7 @@ def switch_rigs(old: LiveSession, cmd: SwitchRigs, runs: RunStore, limits: RunLi
     )
     new.cmp_load_kg = old.cmp_load_kg  # the CMP running (a SetCmp may have changed it) was made for it
     set_payload(new, old.plant.load_kg())
+    freeze_long_lived(thaw_first=True)  # no loop ticks between the two sessions
     new.start()
     new.take_over_commands(old)  # what the old loop had queued but not applied runs on the new rigs
     return new
