@@ -67,6 +67,10 @@ class SafetyPolicy(Enum):
         the learned load torque and strong damping). A demo never loses its arms; it resumes (one
         "resumed" event) only once they are at rest for REST_HOLD_S and no force input acts, and then
         blends the controller back in over RESUME_RAMP_S, so a stop never oscillates with a resume.
+        A live plant also steps MuJoCo holding the GIL (app.sim.gil_holding_mj_step): its loop shares a
+        process with a publishing thread, and the bindings' step handed that thread the GIL every step.
+        The state is the same bit for bit; a MuJoCo fatal error ends the loop process, which its
+        supervisor restarts, where offline it raises mujoco.FatalError.
     """
 
     OFFLINE = "offline"
@@ -412,7 +416,7 @@ class Rig:
     ) -> None:
         self.robot = robot
         self.reference = reference
-        self.plant = Plant(robot, sensor)
+        self.plant = Plant(robot, sensor, hold_gil=policy is SafetyPolicy.LIVE)
         self.decimation = control_decimation(rate_hz, self.plant.dt_s)
         self.controller = Controller(robot, reference, config, dt_s=self.decimation * self.plant.dt_s)
         self.forces = ForceInputs(robot)

@@ -154,6 +154,11 @@ def gil_holding_mj_step() -> Callable[[int, int], None] | None:
     each of its steps handed the GIL to the publishing thread, and waited for it back (measured: 10 us a
     step alone, 5.2 ms a step beside a thread busy in Python). The step is 10 us of C: holding the GIL for
     it costs the other threads nothing they notice. Called with the addresses of an MjModel and an MjData.
+
+    One thing it loses: the bindings turn MuJoCo's fatal errors (mju_error: an invalid model option, an
+    exhausted arena) into ``mujoco.FatalError``; through ctypes MuJoCo's own handler prints the error and
+    ends the process. So only the live loop steps this way (``Plant(hold_gil=True)``, app.rig.SafetyPolicy),
+    whose process has a supervisor that reports and restarts it; offline runs keep the bindings' step.
     """
     for lib in sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*")):
         try:
@@ -172,11 +177,13 @@ MJ_STEP_HOLDING_GIL = gil_holding_mj_step()
 class Plant:
     """Two LWR-4 arms in MuJoCo, stepped one control tick (1 ms) at a time with ``mj_step``."""
 
-    def __init__(self, robot: Robot, sensor: SensorConfig | None = None) -> None:
+    def __init__(self, robot: Robot, sensor: SensorConfig | None = None, hold_gil: bool = False) -> None:
+        """hold_gil: step through MJ_STEP_HOLDING_GIL (see gil_holding_mj_step; the live loop's plants)."""
         self.robot = robot
         self.model = robot.mj_model
         self.data = mujoco.MjData(self.model)
-        self._addresses = (self.model._address, self.data._address)  # for MJ_STEP_HOLDING_GIL
+        self._step_holding_gil = MJ_STEP_HOLDING_GIL if hold_gil else None
+        self._addresses = (self.model._address, self.data._address)  # for _step_holding_gil
         self.sensor = sensor or SensorConfig()
         self.dt_s = float(self.model.opt.timestep)
         m, d = self.model, self.data
@@ -409,10 +416,10 @@ class Plant:
         if self._pushing or self._pushed:
             self._apply_pushes()
             self._pushed = self._pushing
-        if MJ_STEP_HOLDING_GIL is None:
+        if self._step_holding_gil is None:
             mujoco.mj_step(self.model, d)
         else:
-            MJ_STEP_HOLDING_GIL(self._addresses[0], self._addresses[1])
+            self._step_holding_gil(self._addresses[0], self._addresses[1])
         # MuJoCo warns (and resets the state) on a non-finite or huge command, velocity, position or
         # acceleration; this plant has no contacts, so any warning at all is a fault
         warned = self._warning_counts.tobytes()  # comparing bytes is the cheapest test for any change

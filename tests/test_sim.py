@@ -175,15 +175,16 @@ def test_bad_point_forces_are_refused_and_a_good_one_acts_on_its_arm(robot: Robo
 
 
 def test_the_plant_steps_as_the_bindings_mj_step_does_and_keeps_the_gil_meanwhile(robot: Robot) -> None:
-    """Plant.step calls MuJoCo's C mj_step holding the GIL (app.sim.gil_holding_mj_step): the same states as
-    mujoco.mj_step, bit for bit, also after set_load replaced the model, and no other thread runs during it."""
+    """A live plant (hold_gil) calls MuJoCo's C mj_step holding the GIL (app.sim.gil_holding_mj_step): the same
+    states as mujoco.mj_step, bit for bit, also after set_load replaced the model, and no other thread runs
+    during it."""
     import sys
     import threading
 
     from app.sim import MJ_STEP_HOLDING_GIL
 
     assert MJ_STEP_HOLDING_GIL is not None, "libmujoco not found beside the bindings"
-    plant = Plant(robot)
+    plant = Plant(robot, hold_gil=True)
     plant.set_load("left", 1.5)  # a copied model: its address must follow
     data = mujoco.MjData(plant.model)
     data.qpos[:], data.qvel[:] = plant.data.qpos, plant.data.qvel
@@ -220,3 +221,13 @@ def test_the_plant_steps_as_the_bindings_mj_step_does_and_keeps_the_gil_meanwhil
         sys.setswitchinterval(interval)
         spinner.join()
     assert during == 0, f"another thread ran {during} loops during five steps: the step let go of the GIL"
+
+
+def test_an_offline_plant_turns_a_mujoco_fatal_error_into_an_exception(robot: Robot) -> None:
+    """Offline plants keep the bindings' mj_step, which raises mujoco.FatalError (through ctypes, MuJoCo would
+    end the process): the reason a plant holds the GIL only when asked to."""
+    plant = Plant(robot)
+    plant.set_load("left", 1.0)  # a copy of the model, which this test may break
+    plant.model.opt.integrator = 99
+    with pytest.raises(mujoco.FatalError, match="integrator"):
+        plant.step(np.zeros(robot.n_q))
