@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -201,3 +203,14 @@ def test_a_drag_given_and_released_while_paused_shows_as_it_will_act(session: Li
     session._publish(force=True)
     assert not session.snapshot().applied_n.any()
     assert session.plant.t_s == t0  # still paused: nothing was stepped
+
+
+def test_the_bench_reports_its_contract_keys_and_the_paced_tick(learned_data: Path) -> None:
+    """``bench``'s figures (DESIGN.md: mj_step_us, tick_us, their ratio, realtime_factor), and the tick paced at
+    1 kHz as the live loop runs it, each a positive time; the ratio is the two timings' own."""
+    from app.bench.tick import run_bench
+
+    out = run_bench(ticks=300, folder=str(learned_data))
+    for key in ("mj_step_us", "tick_us", "ratio", "realtime_factor", "paced_tick_us"):
+        assert out[key] > 0.0, key
+    assert out["ratio"] == pytest.approx(out["tick_us"] / out["mj_step_us"])

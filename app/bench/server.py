@@ -527,7 +527,8 @@ def run_server_bench(
     server stopped) beside the live loop's figures; ``live_tick_us_per_rig`` is the loop's own cost, its
     median tick's CPU time in the loop's thread, divided by the rigs (``live_tick_wall_us_per_rig``: the same
     from the wall clock, which counts the waits for the interpreter and the processor that other threads and
-    processes cause), and ``load_avg_1m`` says how busy the machine was.
+    processes cause), ``live_to_paced_tick`` compares it with the offline tick paced at 1 kHz as the loop is
+    (app.bench.tick.paced_tick_us), and ``load_avg_1m`` says how busy the machine was.
     """
     if not (
         1 <= clients <= MAX_CLIENTS
@@ -592,5 +593,7 @@ def run_server_bench(
         "live_tick_us_per_rig": per_rig,
         "live_tick_wall_us_per_rig": result["tick_p50_us"] / compare,
         "live_to_offline_tick": per_rig / offline["tick_us"],
+        "paced_tick_us": offline["paced_tick_us"],
+        "live_to_paced_tick": per_rig / offline["paced_tick_us"],
         "load_avg_1m": load_avg,
     }

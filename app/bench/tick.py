@@ -18,6 +18,29 @@ from app.sim import PushProfile
 
 #: Each timing is the median of this many runs, the bare step and the tick alternating in one process.
 RUNS = 5
+#: Ticks of the paced run (paced_tick_us): a second of the loop's own time.
+PACED_TICKS = 1000
+
+
+def paced_tick_us(rig: Rig, table: TermsTable, ticks: int) -> float:
+    """The median CPU time [us] of the rig's tick when it sleeps until the next millisecond between ticks, as
+    the live loop runs it (app.server.pacing), instead of ticking back to back.
+
+    The same tick costs more then: after each sleep the processor's caches and predictors hold what ran
+    meanwhile (on a virtual machine, perhaps another machine's work). Measured here: 38 us back to back,
+    101-109 us paced, with nothing else of ours running. This is the fair yardstick of the live loop's
+    ``live_tick_us_per_rig``, which pays it on every tick.
+    """
+    rig.reset()
+    cpu_us = []
+    next_s = time.perf_counter()
+    for _ in range(ticks):
+        next_s += rig.plant.dt_s
+        time.sleep(max(next_s - time.perf_counter(), 0.0))
+        t0 = time.thread_time()
+        rig.step_into(table, 0)
+        cpu_us.append((time.thread_time() - t0) * 1e6)
+    return statistics.median(cpu_us)
 
 
 def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
@@ -25,9 +48,9 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
     safety policy, sensing, step), RUNS times.
 
     Returns:
-        mj_step_us, tick_us (medians), their ratio, realtime_factor (the median over RUNS pushed offline
-        episodes of the entire controller, with their per-tick recording, after a first one, whose figure
-        is realtime_factor_first), warmup_s (building the controller and its
+        mj_step_us, tick_us (medians), their ratio, paced_tick_us (paced_tick_us), realtime_factor (the
+        median over RUNS pushed offline episodes of the entire controller, with their per-tick recording,
+        after a first one, whose figure is realtime_factor_first), warmup_s (building the controller and its
         first ticks, where the compiled law loads from its cache or compiles), and the sizes timed.
     """
     robot, chosen = cmp_for_load(DEFAULT_LOAD_KG, folder=folder)
@@ -57,6 +80,7 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
             rig.step_into(table, 0)
         tick_us.append((time.perf_counter() - t0) / ticks * 1e6)
     mj_step_us, tick = statistics.median(bare_us), statistics.median(tick_us)
+    paced_us = paced_tick_us(rig, table, min(ticks, PACED_TICKS))
 
     # the offline real-time factor in steady state, as a sweep's worker runs episode after episode: the
     # first pushed episode of a process also loads (or compiles) the push's compiled helpers, so it is
@@ -71,6 +95,7 @@ def run_bench(ticks: int = 5000, folder: str | None = None) -> dict[str, Any]:
         "mj_step_us": mj_step_us,
         "tick_us": tick,
         "ratio": tick / mj_step_us,
+        "paced_tick_us": paced_us,
         "realtime_factor": statistics.median(factors[1:]),
         "realtime_factor_first": factors[0],
         "warmup_s": warmup_s,
