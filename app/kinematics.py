@@ -24,7 +24,7 @@ import pinocchio as pin
 from numba import njit
 
 from app.errors import InputError
-from app.linalg import SIGMA_MIN, copy_into, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec
+from app.linalg import SIGMA_MIN, copy_into, cross3, damped_pinv_solve, half_way_rotation, matmul, matvec, matvec_into
 from app.linalg import add_into as add_into  # re-exported for the law, as matTvec
 from app.linalg import dot as dot  # re-exported for the law
 from app.linalg import matTvec as matTvec  # re-exported: the law imports its helpers from here
@@ -186,10 +186,13 @@ def orientation_error(R: Mat, R_d: Mat) -> Vec:
 @njit(cache=True)
 def task_error_into(e: Vec, pose: TaskPose, target: TaskTarget) -> None:
     """Eqs. abs_error and rel_error: e = [e_abs; e_rel] (12,), in the world [m, rad], written into e."""
-    copy_into(e[0:3], target.p_absd - pose.p_abs)
+    for i in range(3):
+        e[i] = target.p_absd[i] - pose.p_abs[i]
     copy_into(e[3:6], orientation_error(pose.R_abs, target.R_absd))
-    copy_into(e[6:9], matvec(pose.R_abs, target.p_reld_abs) - pose.p_rel)
-    copy_into(e[9:12], matvec(pose.R_1, orientation_error(pose.R_rel, target.R_reld)))
+    matvec_into(e[6:9], pose.R_abs, target.p_reld_abs)
+    for i in range(3):
+        e[6 + i] -= pose.p_rel[i]
+    matvec_into(e[9:12], pose.R_1, orientation_error(pose.R_rel, target.R_reld))
 
 
 def task_error(pose: TaskPose, target: TaskTarget) -> Vec:

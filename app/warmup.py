@@ -153,7 +153,7 @@ def compile_small_terms() -> None:
     rigid_body_torque_into(row, M, w, w)
     joint_impedance_into(row, 1.0, w, w, w, w, w)
     filtered_acceleration(np.zeros(1 + 2 * w.shape[0]), w, 0.5, 0.001)
-    symmetric_task_torque_into(row, J, np.ones(12), np.ones(12), np.ones(12), np.ones(12))
+    symmetric_task_torque_into(row, J, np.ones(12), np.ones(12), np.ones(12), np.ones(12), w)
     virtual_force_translation_into(row, J_1, J_2, np.ones(6), np.ones(6))
     expected_load_torque(J_1, np.eye(3), np.ones(6), v3)
     load_lever(v3, v3)

@@ -204,10 +204,26 @@ def rigid_body_torque_into(tau: np.ndarray, M: np.ndarray, nle: np.ndarray, qdd:
 
 @njit(cache=True)
 def symmetric_task_torque_into(
-    tau: np.ndarray, J: np.ndarray, K_task: np.ndarray, e: np.ndarray, D_task: np.ndarray, e_dot: np.ndarray
+    tau: np.ndarray,
+    J: np.ndarray,
+    K_task: np.ndarray,
+    e: np.ndarray,
+    D_task: np.ndarray,
+    v_d: np.ndarray,
+    qd: np.ndarray,
 ) -> None:
-    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q), written into tau."""
-    matTvec_into(tau, J, K_task * e + D_task * e_dot)
+    """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q), written into tau, with
+    e_dot = v_d - J qd (eq. bi-man_diff_kin), each row of the task computed in turn (no array of its own)."""
+    m = J.shape[1]
+    for i in range(m):
+        tau[i] = 0.0
+    for k in range(J.shape[0]):
+        J_qd = 0.0
+        for i in range(m):
+            J_qd += J[k, i] * qd[i]
+        w = K_task[k] * e[k] + D_task[k] * (v_d[k] - J_qd)
+        for i in range(m):
+            tau[i] += J[k, i] * w
 
 
 @njit(cache=True)
@@ -562,7 +578,7 @@ def control_tick(
     e = out.e_task[row]
     task_error_into(e, pose, target)
     if par.tau_biman_on:
-        symmetric_task_torque_into(tau_biman, J, par.K_task, e, par.D_task, v_d - matvec(J, qd))
+        symmetric_task_torque_into(tau_biman, J, par.K_task, e, par.D_task, v_d, qd)
         if par.redundant:
             add_into(tau_biman, nullspace_posture_torque(J, par.K_s1, par.K_q, q_d, q, par.sigma_min))
     else:
