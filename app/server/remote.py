@@ -162,6 +162,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
     # the reference needs only the kinematics and the pseudo-inverse, which the server waited for before it
     # launched this process: built now, while the gate may still be closed
     reference = reference_from_cmp(robot, cmp)
+    freeze_long_lived()  # the modules, models and reference: the long collection, before the gate opens
     # the rigs' first tick loads the compiled law from numba's cache: on a first start, not before the
     # server's compilation has put it there (else this process would compile it a second time beside it)
     while gate is not None and not gate.wait(PUBLISH_S):
@@ -181,7 +182,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
     )
     if spec.payload_kg is not None:
         set_payload(session, spec.payload_kg)
-    freeze_long_lived()
+    freeze_long_lived()  # and the session's objects (a short collection: the rest is frozen already)
     session.start()
     sent_event = sent_result = 0
     n = 0
