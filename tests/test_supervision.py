@@ -294,3 +294,30 @@ def test_a_restart_request_replaces_a_running_loop_and_answers_once_it_ticks(  #
             assert [e.kind for e in proc.events_after(0)].count("loop_restart") >= 2
     finally:
         proc.stop()
+
+
+STORM_SCRIPT = """
+import os, signal, subprocess, sys
+from app.server import remote
+signal.signal(signal.SIGTERM, remote._on_sigterm)
+spam = "import os, signal, sys\\nfor _ in range(20000): os.kill(int(sys.argv[1]), signal.SIGTERM)"
+storm = subprocess.Popen([sys.executable, "-c", spam, str(os.getpid())])
+while storm.poll() is None:
+    remote._terminate.is_set()
+print("set" if remote._terminate.is_set() else "not set")
+"""
+
+
+def test_the_loop_process_sigterm_handler_survives_a_storm_of_sigterms() -> None:
+    """The child's SIGTERM handler takes no lock: a SIGTERM arriving while the handler runs re-enters it. With
+    a threading.Event, whose set() holds a lock, that blocked the main thread for good (a loop process then
+    outlived its killed server); 20,000 signals from another process hit that window in a trial run."""
+    import subprocess
+    import sys
+
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, "-c", STORM_SCRIPT], capture_output=True, text=True, timeout=HANG_S, cwd=repo,
+        env={**os.environ, "PYTHONPATH": str(repo)},
+    )  # fmt: skip
+    assert out.stdout.strip() == "set", out.stderr[-2000:]

@@ -93,9 +93,24 @@ LOOP_NICE = -10
 log = logging.getLogger(__name__)
 
 
+class SignalFlag:
+    """A flag a signal handler sets: one attribute, no lock. (threading.Event.set takes a lock, and a
+    SIGTERM that came while the handler's own Event.set held it blocked the handler, and with it the main
+    thread, for good: a loop process outlived its killed server.)"""
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+
 #: Set in the child by SIGTERM (its parent died, or someone asked it to end); the publishing loop
 #: checks it at least every PUBLISH_S. A flag, not an exception: it must not cut a shutdown short.
-_terminate = threading.Event()
+_terminate = SignalFlag()
 
 
 def _on_sigterm(signum: int, frame: FrameType | None) -> None:
