@@ -213,17 +213,12 @@ def symmetric_task_torque_into(
     qd: np.ndarray,
 ) -> None:
     """Eq. torque_ctrler: tau_biman = J^T (K_task e + D_task e_dot) [Nm], J (12, n_q), written into tau, with
-    e_dot = v_d - J qd (eq. bi-man_diff_kin), each row of the task computed in turn (no array of its own)."""
-    m = J.shape[1]
-    for i in range(m):
-        tau[i] = 0.0
-    for k in range(J.shape[0]):
-        J_qd = 0.0
-        for i in range(m):
-            J_qd += J[k, i] * qd[i]
-        w = K_task[k] * e[k] + D_task[k] * (v_d[k] - J_qd)
-        for i in range(m):
-            tau[i] += J[k, i] * w
+    e_dot = v_d - J qd (eq. bi-man_diff_kin); one task-sized array holds J qd, then the task force."""
+    w = np.empty(J.shape[0])
+    matvec_into(w, J, qd)
+    for k in range(w.shape[0]):
+        w[k] = K_task[k] * e[k] + D_task[k] * (v_d[k] - w[k])
+    matTvec_into(tau, J, w)
 
 
 @njit(cache=True)
