@@ -6,10 +6,13 @@ and gain can be checked exactly one tick after the scene sent it.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import socket
+import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -17,12 +20,21 @@ import numpy as np
 import pytest
 from serving import HANG_S, came_true
 
-from app.bench.server import free_port
+from app.bench.server import CAMERA_MESSAGE, free_port
 from app.cmp import CMP
 from app.control import GAIN_LIMITS, Gains, Reference, reference_from_cmp
 from app.rig import MAX_HANDLE_FORCE_N, tcp_handle_point
 from app.robot import Robot
-from app.server.protocol import Command, ReleaseClient, ReleaseHandle, SetGains, SetHandle, SetSwitches
+from app.server.protocol import (
+    Command,
+    ReleaseClient,
+    ReleaseHandle,
+    SetGains,
+    SetHandle,
+    SetHandleForce,
+    SetSwitches,
+)
+from app.server.proxy import PROXY_HEADER, PROXY_SECRET
 from app.server.runlog import RunStore
 from app.server.scene import SceneServer
 from app.server.scene.gui import USER_EDIT_HOLD_S
@@ -71,6 +83,39 @@ def sent(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> list[Command]
 
     monkeypatch.setattr(session, "submit", record)
     return log
+
+
+@contextmanager
+def watching(scene: SceneServer, port: int) -> Iterator[None]:
+    """A scene client on viser's own port (connected as the main port's proxy connects), reading all it is
+    sent, from when viser counts it as a client until the block ends."""
+    import msgspec
+    import viser
+    from websockets.asyncio.client import connect
+
+    done = threading.Event()
+
+    async def client() -> None:
+        async with connect(
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            additional_headers={PROXY_HEADER: PROXY_SECRET},
+            max_size=None,
+            proxy=None,
+        ) as ws:
+            await ws.send(msgspec.msgpack.encode(CAMERA_MESSAGE))  # what makes viser count it as a client
+            while not done.is_set():
+                with suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(ws.recv(), timeout=0.1)
+
+    thread = threading.Thread(target=asyncio.run, args=(client(),), daemon=True)
+    thread.start()
+    try:
+        assert came_true(lambda: len(scene.server.get_clients()) == 1), "the scene client was not counted"
+        yield
+    finally:
+        done.set()
+        thread.join(HANG_S)
 
 
 def handle_commands(log: list[Command]) -> list[SetHandle | ReleaseHandle | ReleaseClient]:
@@ -245,22 +290,59 @@ def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
         for name, frame in scene.nodes.body_frames.items():
             assert frame.name == f"/robot/{name}"
 
-        for _ in range(300):  # the update thread follows the snapshots
+        for _ in range(300):  # the update thread follows the snapshots (while someone watches)
             session.tick()
         snap = session.snapshot()
         b = model.body("left/link7").id
         frame = scene.nodes.body_frames["left/link7"]
-        # to within its deadband (a move below it is not sent to the browsers)
-        assert came_true(lambda: np.abs(frame.position - snap.body_pos[b]).max() <= POSE_DEADBAND_M)
+        with watching(scene, port):
+            # to within its deadband (a move below it is not sent to the browsers)
+            assert came_true(lambda: np.abs(frame.position - snap.body_pos[b]).max() <= POSE_DEADBAND_M)
     finally:
         scene.stop()
     assert state.viser_port is None
 
 
+def test_with_no_client_connected_the_update_thread_sends_nothing_until_one_comes(
+    session: LiveSession, state: ServerState, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An idle server sends nothing (no poses, panel or plots); a client that connects gets updates at once."""
+    port = free_port()
+    scene = SceneServer(state, "127.0.0.1", port)
+    calls = {"_follow_rigs": 0, "_update": 0}
+    for name in calls:
+        original = getattr(scene, name)
+
+        def counted(*args: Any, _name: str = name, _original: Any = original) -> Any:
+            calls[_name] += 1
+            return _original(*args)
+
+        monkeypatch.setattr(scene, name, counted)
+    try:
+        scene.start()
+        assert scene.wait_built(HANG_S)
+        # counted in the update thread's own rounds: 20 rounds with nobody watching, and no update
+        assert came_true(lambda: calls["_follow_rigs"] >= 20)
+        assert calls["_update"] == 0
+        session.submit(SetHandleForce("test", "left", (0.0, 30.0, 0.0)))  # a move the scene must show
+        for _ in range(300):
+            session.tick()
+        snap = session.snapshot()
+        b = session.robot.mj_model.body("left/link7").id
+        frame = scene.nodes.body_frames["left/link7"]
+        assert np.abs(frame.position - snap.body_pos[b]).max() > POSE_DEADBAND_M  # the scene still shows the past
+        with watching(scene, port):
+            assert came_true(lambda: np.abs(frame.position - snap.body_pos[b]).max() <= POSE_DEADBAND_M)
+            assert calls["_update"] >= 1
+    finally:
+        scene.stop()
+
+
 def test_gui_callbacks_change_switches_and_gains_on_the_next_tick(
     session: LiveSession, state: ServerState, sent: list[Command]
 ) -> None:
-    scene = SceneServer(state, "127.0.0.1", free_port())
+    port = free_port()
+    scene = SceneServer(state, "127.0.0.1", port)
     try:
         scene.start()
         before = session.controller.config
@@ -280,7 +362,8 @@ def test_gui_callbacks_change_switches_and_gains_on_the_next_tick(
         for _ in range(SNAPSHOT_EVERY_TICKS + 1):
             session.tick()
         slider = scene.gui.gui_gains["K_abs_pos_n_per_m"]
-        assert came_true(lambda: slider.value == 123.0, timeout_s=3 * USER_EDIT_HOLD_S + 2.0)
+        with watching(scene, port):  # the panel follows the session while someone watches it
+            assert came_true(lambda: slider.value == 123.0, timeout_s=3 * USER_EDIT_HOLD_S + 2.0)
         time.sleep(0.3)
         assert sum(isinstance(c, SetGains | SetSwitches) for c in sent) == n_sent + 1  # only the API's
         assert scene.gui.gui_switches["tau_vft"].value is False

@@ -5,7 +5,9 @@ CMP is still being learned) it shows the status and the learning progress only; 
 session appears it builds, once, the robot nodes (app.server.scene.meshes) and the control panel
 (app.server.scene.gui), and gives every client its force handles (app.server.scene.handles). An
 update thread then pushes poses at about 40 Hz and keeps the GUI in sync with the session a few
-times per second. Nothing is created in the 1 kHz loop: when compare mode is switched (the snapshot's
+times per second, while a client is connected (with none it sends nothing, which cost an idle server an
+eighth of a core; viser gives a client that comes what it was last sent, and the next update the rest).
+Nothing is created in the 1 kHz loop: when compare mode is switched (the snapshot's
 rigs change), this update thread removes the other rigs' nodes and builds the new ones', and frames
 the camera for the new count; the main rig's nodes and handles stay.
 
@@ -288,6 +290,11 @@ class SceneServer:
                     elif t0 >= next_gui:  # still learning: the status only
                         self.gui.update_status()
                         next_gui = t0 + 1.0 / GUI_SYNC_HZ
+                elif not self.server.get_clients():
+                    # nobody watches: nothing to send (viser keeps what it was last sent for a client that
+                    # comes, and the update after it comes sends the poses, the panel and the plots anew)
+                    self._follow_rigs(session, session.snapshot())
+                    next_gui = next_plot = 0.0
                 else:
                     self._update(session, t0 >= next_gui, t0 >= next_plot)
                     if t0 >= next_gui:
@@ -302,10 +309,14 @@ class SceneServer:
                 self._stop.wait(1.0)
             self._stop.wait(max(0.0, period - (time.monotonic() - t0)))
 
-    def _update(self, session: SessionAPI, gui: bool, plots: bool) -> None:
-        snap = session.snapshot()
+    def _follow_rigs(self, session: SessionAPI, snap: Snapshot) -> None:
+        """Rebuild the rigs' nodes if compare mode was switched (also while nobody watches)."""
         if rig_names(snap) != self.rig_nodes.built_for:
             self._rebuild_rigs(session, snap)
+
+    def _update(self, session: SessionAPI, gui: bool, plots: bool) -> None:
+        snap = session.snapshot()
+        self._follow_rigs(session, snap)
         self.handles.refresh(snap)
         server = self.server
         with server.atomic():
