@@ -12,6 +12,8 @@ Servers (tests/serving.py has the helpers: ready_server, wait_until, wait_ticks,
     shared_server    one ``serve`` subprocess on a copy of learned_data for every test that does not need
                      isolation: leave it as you found it (switches, gains, playing, no recording). A test
                      that kills, fills or corrupts a server starts its own with ``ready_server(data_copy, ...)``.
+                     It runs while the tests of a worker use it, one after another, and stops before a test
+                     that does not (SharedServer).
 Workers: the suite runs on two pytest-xdist workers (pyproject's addopts, ``--dist loadfile``), so each
 file runs in one worker and its module fixtures are made once; a session fixture is made once per worker
 that needs it. ``-n 0`` runs everything in one process.
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Iterator
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -102,11 +105,56 @@ def data_copy(learned_data: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(learned_data, tmp_path / "data"))
 
 
-@pytest.fixture(scope="session")
-def shared_server(learned_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    """One ``serve`` on a copy of learned_data, shared by every test that leaves it as it found it."""
-    tmp = tmp_path_factory.mktemp("shared-server")
-    data = Path(shutil.copytree(learned_data, tmp / "data"))
-    with ready_server(data, tmp / "server.log") as served:
-        yield served
+class SharedServer:
+    """The session's shared ``serve``, started when a test needs it and stopped once the next test of this
+    worker does not (pytest_runtest_teardown below): an idle server's 1 kHz loop costs a tenth of a core,
+    which the tests of the rest of the session need. Each start is on a fresh copy of learned_data."""
 
+    def __init__(self, learned_data: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
+        self._learned_data, self._tmp_path_factory = learned_data, tmp_path_factory
+        self._running: tuple[ExitStack, Served] | None = None
+        self.starts = 0
+
+    def get(self) -> Served:
+        if self._running is None:
+            tmp = self._tmp_path_factory.mktemp("shared-server")
+            data = Path(shutil.copytree(self._learned_data, tmp / "data"))
+            stack = ExitStack()
+            served = stack.enter_context(ready_server(data, tmp / "server.log"))
+            self._running = (stack, served)
+            self.starts += 1
+        return self._running[1]
+
+    def stop(self) -> None:
+        if self._running is not None:
+            stack, self._running = self._running[0], None
+            stack.close()
+
+
+SHARED_SERVER = pytest.StashKey[SharedServer]()
+
+
+@pytest.fixture(scope="session")
+def shared_server_manager(learned_data: Path, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+                          ) -> Iterator[SharedServer]:  # fmt: skip
+    manager = SharedServer(learned_data, tmp_path_factory)
+    request.config.stash[SHARED_SERVER] = manager
+    try:
+        yield manager
+    finally:
+        manager.stop()
+        del request.config.stash[SHARED_SERVER]
+
+
+@pytest.fixture(scope="module")
+def shared_server(shared_server_manager: SharedServer) -> Served:
+    """One ``serve`` on a copy of learned_data, shared by every test that leaves it as it found it (while
+    consecutive tests of a worker use it, the same process)."""
+    return shared_server_manager.get()
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own teardown, which ends the module fixtures that use it
+def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
+    manager = item.config.stash.get(SHARED_SERVER, None)
+    if manager is not None and (nextitem is None or "shared_server" not in nextitem.fixturenames):
+        manager.stop()
