@@ -155,6 +155,14 @@ def shared_server(shared_server_manager: SharedServer) -> Served:
 
 @pytest.hookimpl(trylast=True)  # after pytest's own teardown, which ends the module fixtures that use it
 def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> None:
+    """Stop the shared server after a module's last test unless the next module's first test uses it (within a
+    module it runs on: its tests hold it through the module-scoped shared_server)."""
     manager = item.config.stash.get(SHARED_SERVER, None)
-    if manager is not None and (nextitem is None or "shared_server" not in nextitem.fixturenames):
+    if manager is None:
+        return
+    if nextitem is None:
+        manager.stop()
+        return
+    module, next_module = getattr(item, "module", None), getattr(nextitem, "module", None)
+    if next_module is not module and "shared_server" not in getattr(nextitem, "fixturenames", ()):
         manager.stop()
