@@ -89,6 +89,12 @@ def test_the_tick_s_cpu_time_counts_its_work_but_not_its_waits() -> None:
     busy = measure(compute)
     assert 2000.0 <= busy["tick_cpu_p50_us"] <= busy["tick_p50_us"] + 50.0
 
+    # an overrun (a tick late by more than MAX_LAG_S: the schedule starts anew) samples no extra tick
+    from app.server.pacing import MAX_LAG_S
+
+    calls = iter(range(10**6))
+    measure(lambda: time.sleep(1.5 * MAX_LAG_S) if next(calls) == 10 else None)
+
 
 def test_the_percentiles_follow_every_read_at_first_then_every_500_ticks() -> None:
     from app.server.pacing import PERCENTILES_EVERY_TICKS

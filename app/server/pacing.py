@@ -129,7 +129,7 @@ def run_paced(tick: Callable[[], None], dt_s: float, stop: threading.Event, stat
             stats.overruns += 1
             anchor, k = now, 0
             lag = 0.0
-        sample_cpu = k % CPU_SAMPLE_EVERY_TICKS == 0
+        sample_cpu = stats.ticks % CPU_SAMPLE_EVERY_TICKS == 0  # by the tick count: an overrun resets k
         cpu0 = time.thread_time() if sample_cpu else 0.0
         t0 = time.perf_counter()
         tick()
