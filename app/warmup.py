@@ -17,7 +17,9 @@ cache and compiles the tick's own body. The split keeps the first busy until the
 tick, the one step that nothing runs beside (about a quarter of the whole). Each numba function has cache files of its
 own, and no function is compiled by both parts. The CMP's learning, in the server's process, uses the
 same kinematics and pseudo-inverse: it waits for them (:meth:`TickCompiler.wait_for_kinematics`) and
-loads them from the cache instead of compiling them a third time beside the two processes.
+loads them from the cache instead of compiling them a third time beside the two processes. On a machine
+with two cores it also waits for the first part to end (:meth:`TickCompiler.wait_for_a_free_core`): it
+then learns on the core that the tick's last step leaves idle, instead of slowing both parts beside them.
 
 On a machine whose cache is warm the processes would only load the cached code, which still costs two
 interpreters and their imports (about 4 s of a start, and a core each): so the tick's part, once it has
@@ -217,11 +219,15 @@ def leave_warm_stamp(redundant: bool) -> None:
         pass  # the next start compiles again: only slower
 
 
-def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any) -> None:
+def compile_part(
+    part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any, tick_done: Any = None
+) -> None:
     """One of TickCompiler's processes: ``part`` "solvers" (compile_solver_terms) or "tick" (the rest).
 
     kinematics, solver: events set once the task kinematics, resp. the pseudo-inverse, are in the cache;
-    solver_done: set when the "solvers" part ended (also if it failed: the tick then compiles what is missing).
+    solver_done: set when the "solvers" part ended (also if it failed: the tick then compiles what is missing);
+    tick_done: set once the tick's part compiled everything and left its stamp (before its process exits,
+    which took half a second more: numba's and LLVM's teardown).
     """
     if part == "solvers":
         try:
@@ -242,6 +248,16 @@ def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solve
     # once the rig stands (its context's constructor compiled), the tick waits for the other part's terms
     compile_live_tick(redundant, lambda: solver_done.wait(600.0))
     leave_warm_stamp(redundant)  # every part is in the cache: the other's too (the tick waited for it)
+    if tick_done is not None:
+        tick_done.set()
+
+
+def usable_cores() -> int:
+    """The processors this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
 
 
 @dataclass
@@ -261,7 +277,7 @@ class TickCompiler:
             self.cached = True
             return self
         ctx = mp.get_context("spawn")  # no fork of a threaded server
-        self._events = (ctx.Event(), ctx.Event(), ctx.Event())  # kinematics, solver, solver_done
+        self._events = (ctx.Event(), ctx.Event(), ctx.Event(), ctx.Event())  # kinematics, solver, solver/tick done
         self._procs = tuple(
             ctx.Process(
                 target=compile_part, args=(part, self.redundant, *self._events), name=f"compile-{part}", daemon=True
@@ -291,6 +307,19 @@ class TickCompiler:
             time.sleep(0.05)
         return False
 
+    def wait_for_a_free_core(self, timeout_s: float = 600.0) -> None:
+        """On a machine with fewer cores than these processes and the caller, wait until one has ended (the
+        solvers' part ends first; the tick's part then compiles the tick alone, a core left idle).
+
+        On two cores the CMP's learning beside both processes took a third of each core from them, and the
+        tick waits for both: learning once the first has ended made the first start 1.5-2 s sooner.
+        """
+        if self.cached or not self._events or usable_cores() > len(self._procs):
+            return
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self.running and not self._events[2].wait(0.05):
+            pass
+
     def wait(self, timeout_s: float = 600.0) -> bool:
         """Wait until the compilation ended; whether it succeeded (if not, the loop compiles for itself)."""
         if self.cached:
@@ -298,11 +327,16 @@ class TickCompiler:
         if not self._procs:
             return False
         deadline = time.monotonic() + timeout_s
-        for proc in self._procs:
-            proc.join(max(deadline - time.monotonic(), 0.0))
-        ended = not self.running
+        tick_done = self._events[3]
+        # the tick's part sets tick_done when all is in the cache (its process exits after); a part that failed
+        # ends without it
+        while time.monotonic() < deadline and not tick_done.wait(0.05):
+            if not self._procs[-1].is_alive():
+                break
+        if tick_done.is_set():
+            return True  # the processes end by themselves (daemons: with the server at the latest)
         self.stop()  # any still compiling after timeout_s
-        return ended and self._procs[-1].exitcode == 0  # the tick's part compiles what the other left
+        return False
 
     def stop(self) -> None:
         """End both processes (a server that does not start); what they put in numba's cache stays valid."""

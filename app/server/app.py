@@ -26,7 +26,6 @@ from app.errors import BimanualCmpError, StorageError
 from app.robot import DEFAULT_LOAD_KG
 from app.server import STATIC_DIR
 from app.server.pacing import freeze_long_lived
-from app.server.proxy import SCENE_PATH
 from app.server.runlog import RunLimits
 from app.server.security import (
     DEFAULT_MAX_SCENE_CLIENTS,
@@ -98,6 +97,8 @@ def start_scene(state: ServerState, host: str, port: int, n_rigs: int = 1) -> Sc
     Raises:
         RuntimeError: the scene could not listen on the port (SceneServer's refusal).
     """
+    from app.server.proxy import SCENE_PATH  # here: viser and FastAPI load after the compiler started
+
     try:
         from app.server.scene import SceneServer
     except ImportError as exc:
@@ -152,6 +153,7 @@ def run_session(
             state.doing = "waiting for the compiled kinematics, then learning the CMP"
             print("no stored CMP for this load: generalizing or learning it (a few seconds)...", flush=True)
             compiler.wait_for_kinematics()
+            compiler.wait_for_a_free_core()  # on two cores: once the first compile process has ended
             state.doing = "learning the CMP and compiling the control law"
         robot, chosen = cmp_for_load(load_kg, redundant, folder, progress)
         cmp = chosen.cmp
