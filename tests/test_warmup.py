@@ -178,3 +178,62 @@ def test_a_start_that_finds_its_stamp_starts_no_process_and_one_without_compiles
     (tmp_path / "a-file").write_text("")
     warmup.leave_warm_stamp(False)  # a folder that cannot be made: no stamp, and no error
     assert not warmup.warm_stamp(False).exists()
+
+
+class StandInProcess:
+    """What TickCompiler asks of its processes (is_alive, terminate, join), without a process."""
+
+    def __init__(self) -> None:
+        self.alive = True
+
+    def is_alive(self) -> bool:
+        return self.alive
+
+    def terminate(self) -> None:
+        self.alive = False
+
+    def join(self, timeout: float | None = None) -> None:
+        pass
+
+
+def stand_in_compiler() -> tuple[warmup.TickCompiler, list[StandInProcess]]:
+    import threading
+
+    procs = [StandInProcess(), StandInProcess()]
+    compiler = warmup.TickCompiler()
+    compiler._procs = tuple(procs)
+    compiler._events = tuple(threading.Event() for _ in range(4))
+    return compiler, procs
+
+
+def test_on_two_cores_the_learning_waits_for_the_first_part_and_on_more_it_does_not(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import threading
+
+    compiler, _ = stand_in_compiler()
+    solvers_done = compiler._events[2]
+    monkeypatch.setattr(warmup, "usable_cores", lambda: 3)
+    compiler.wait_for_a_free_core(timeout_s=HANG_S)  # a third core: at once
+    assert not solvers_done.is_set()
+
+    monkeypatch.setattr(warmup, "usable_cores", lambda: 2)
+    returned = threading.Event()
+    waiter = threading.Thread(target=lambda: (compiler.wait_for_a_free_core(timeout_s=HANG_S), returned.set()))
+    waiter.start()
+    assert not returned.wait(0.3)  # still waiting: the solvers' part has not ended
+    solvers_done.set()
+    waiter.join(HANG_S)
+    assert returned.is_set()
+
+
+def test_the_compilation_is_done_when_the_tick_part_says_so_not_when_its_process_exits() -> None:
+    compiler, procs = stand_in_compiler()
+    compiler._events[3].set()  # the tick's part has left its stamp; its process still tears down
+    assert compiler.wait(timeout_s=HANG_S) is True
+    assert all(p.alive for p in procs)  # not ended by the server: they exit by themselves
+
+    compiler, procs = stand_in_compiler()
+    procs[-1].alive = False  # the tick's part died without saying it is done
+    assert compiler.wait(timeout_s=HANG_S) is False
+    assert not any(p.alive for p in procs)  # the other is stopped
