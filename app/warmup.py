@@ -219,9 +219,7 @@ def leave_warm_stamp(redundant: bool) -> None:
         pass  # the next start compiles again: only slower
 
 
-def compile_part(
-    part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any, tick_done: Any = None
-) -> None:
+def compile_part(part: str, redundant: bool, kinematics: Any, solver: Any, solver_done: Any, tick_done: Any) -> None:
     """One of TickCompiler's processes: ``part`` "solvers" (compile_solver_terms) or "tick" (the rest).
 
     kinematics, solver: events set once the task kinematics, resp. the pseudo-inverse, are in the cache;
@@ -248,8 +246,7 @@ def compile_part(
     # once the rig stands (its context's constructor compiled), the tick waits for the other part's terms
     compile_live_tick(redundant, lambda: solver_done.wait(600.0))
     leave_warm_stamp(redundant)  # every part is in the cache: the other's too (the tick waited for it)
-    if tick_done is not None:
-        tick_done.set()
+    tick_done.set()
 
 
 def usable_cores() -> int:
@@ -311,8 +308,8 @@ class TickCompiler:
         """On a machine with fewer cores than these processes and the caller, wait until one has ended (the
         solvers' part ends first; the tick's part then compiles the tick alone, a core left idle).
 
-        On two cores the CMP's learning beside both processes took a third of each core from them, and the
-        tick waits for both: learning once the first has ended made the first start 1.5-2 s sooner.
+        On two cores the CMP's learning beside both processes slowed both, and the tick waits for both:
+        learning once the first has ended made the first start 1.5-2 s sooner.
         """
         if self.cached or not self._events or usable_cores() > len(self._procs):
             return

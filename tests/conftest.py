@@ -12,8 +12,8 @@ Servers (tests/serving.py has the helpers: ready_server, wait_until, wait_ticks,
     shared_server    one ``serve`` subprocess on a copy of learned_data for every test that does not need
                      isolation: leave it as you found it (switches, gains, playing, no recording). A test
                      that kills, fills or corrupts a server starts its own with ``ready_server(data_copy, ...)``.
-                     It runs while the tests of a worker use it, one after another, and stops before a test
-                     that does not (SharedServer).
+                     It runs while consecutive test files of a worker use it, and stops between a file that
+                     uses it and one that does not (SharedServer).
 Workers: the suite runs on two pytest-xdist workers (pyproject's addopts, ``--dist loadfile``), so each
 file runs in one worker and its module fixtures are made once; a session fixture is made once per worker
 that needs it. ``-n 0`` runs everything in one process.
@@ -106,14 +106,13 @@ def data_copy(learned_data: Path, tmp_path: Path) -> Path:
 
 
 class SharedServer:
-    """The session's shared ``serve``, started when a test needs it and stopped once the next test of this
-    worker does not (pytest_runtest_teardown below): an idle server's 1 kHz loop costs a tenth of a core,
+    """The session's shared ``serve``, started when a test file needs it and stopped when the next file of this
+    worker does not (pytest_runtest_teardown below): an idle server's 1 kHz loop costs a sixth of a core,
     which the tests of the rest of the session need. Each start is on a fresh copy of learned_data."""
 
     def __init__(self, learned_data: Path, tmp_path_factory: pytest.TempPathFactory) -> None:
         self._learned_data, self._tmp_path_factory = learned_data, tmp_path_factory
         self._running: tuple[ExitStack, Served] | None = None
-        self.starts = 0
 
     def get(self) -> Served:
         if self._running is None:
@@ -122,7 +121,6 @@ class SharedServer:
             stack = ExitStack()
             served = stack.enter_context(ready_server(data, tmp / "server.log"))
             self._running = (stack, served)
-            self.starts += 1
         return self._running[1]
 
     def stop(self) -> None:
@@ -135,8 +133,9 @@ SHARED_SERVER = pytest.StashKey[SharedServer]()
 
 
 @pytest.fixture(scope="session")
-def shared_server_manager(learned_data: Path, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
-                          ) -> Iterator[SharedServer]:  # fmt: skip
+def shared_server_manager(
+    learned_data: Path, tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+) -> Iterator[SharedServer]:
     manager = SharedServer(learned_data, tmp_path_factory)
     request.config.stash[SHARED_SERVER] = manager
     try:

@@ -12,7 +12,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from serving import HANG_S, came_true
 
-from app.bench.server import CAMERA_MESSAGE, free_port
+from app.bench.server import SceneClient, free_port
 from app.cmp import CMP
 from app.control import GAIN_LIMITS, Gains, Reference, reference_from_cmp
 from app.rig import MAX_HANDLE_FORCE_N, tcp_handle_point
@@ -89,26 +89,17 @@ def sent(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> list[Command]
 def watching(scene: SceneServer, port: int) -> Iterator[None]:
     """A scene client on viser's own port (connected as the main port's proxy connects), reading all it is
     sent, from when viser counts it as a client until the block ends."""
-    import msgspec
-    import viser
-    from websockets.asyncio.client import connect
-
     done = threading.Event()
 
-    async def client() -> None:
-        async with connect(
-            f"ws://127.0.0.1:{port}",
-            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-            additional_headers={PROXY_HEADER: PROXY_SECRET},
-            max_size=None,
-            proxy=None,
-        ) as ws:
-            await ws.send(msgspec.msgpack.encode(CAMERA_MESSAGE))  # what makes viser count it as a client
-            while not done.is_set():
-                with suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(ws.recv(), timeout=0.1)
+    async def watch() -> None:
+        client = SceneClient(port, origin=None, path="", headers={PROXY_HEADER: PROXY_SECRET})
+        await client.connect()
+        await client.send_camera()  # what makes viser count it as a client
+        while not done.is_set():
+            await client.receive(0.1)
+        await client.close()
 
-    thread = threading.Thread(target=asyncio.run, args=(client(),), daemon=True)
+    thread = threading.Thread(target=asyncio.run, args=(watch(),), daemon=True)
     thread.start()
     try:
         assert came_true(lambda: len(scene.server.get_clients()) == 1), "the scene client was not counted"

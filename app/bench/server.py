@@ -102,12 +102,23 @@ class SceneClient:
         port: the main port.
         origin: the Origin header (a browser always sends its page's); None sends none.
         token: the server's token, sent as its cookie.
+        path: the websocket's path ("" for viser's own port, which tests reach as the proxy does).
+        headers: further handshake headers.
     """
 
-    def __init__(self, port: int, origin: str | None = "self", token: str | None = None) -> None:
+    def __init__(
+        self,
+        port: int,
+        origin: str | None = "self",
+        token: str | None = None,
+        path: str = "/scene",
+        headers: dict[str, str] | None = None,
+    ) -> None:
         self.port = port
         self.origin = f"http://127.0.0.1:{port}" if origin == "self" else origin
         self.token = token
+        self.path = path
+        self.headers = dict(headers or {})
         self.ws: Any = None
         self.received = 0
         #: GUI inputs by label: (uuid, the creation message); transform controls by name: owner.
@@ -119,11 +130,11 @@ class SceneClient:
         import viser
         from websockets.asyncio.client import connect
 
-        headers: dict[str, str] = {}
+        headers = dict(self.headers)
         if self.token:
             headers["Cookie"] = f"bimanual_cmp_token={self.token}"
         self.ws = await connect(
-            f"ws://127.0.0.1:{self.port}/scene",
+            f"ws://127.0.0.1:{self.port}{self.path}",
             subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
             origin=self.origin,  # type: ignore[arg-type]
             additional_headers=headers,
