@@ -24,7 +24,7 @@ from app.server.api import create_app
 from app.server.protocol import START_DEADLINE_S, CancelStart, PlayTrajectory, StartRecording
 from app.server.remote import SessionProcess
 from app.server.runlog import RunRecorder, RunStore
-from app.server.session import LiveSession
+from app.server.session import ROLLED_BACK, LiveSession
 from app.server.state import ServerState
 
 DIE_ONCE = "loop-thread-dies-once"
@@ -247,15 +247,28 @@ def test_a_start_adopted_after_its_caller_was_answered_503_is_rolled_back_by_the
 def test_a_start_cancelled_while_its_files_open_never_records(
     session: LiveSession, slow_opening: threading.Event
 ) -> None:
+    """The caller was answered 503 and retries at once: the retry is not refused as busy by the start it
+    gave up on (which a loaded CI met as a 409), and that start's run log is rolled back once it exists."""
     seq = session.submit(StartRecording(10, "slow disk"))
     session.tick()
     session.submit(CancelStart(seq))
     session.tick()
-    slow_opening.set()
-    tick_until_answered(session, seq)
     result = session.result(seq)
     assert result is not None and not result.ok and result.reason == "timeout"
-    assert session.recording_id is None
+    retry = session.submit(StartRecording(10, "the retry"))
+    session.tick()
+    assert session.result(retry) is None  # waiting for its own run log, not refused
+    slow_opening.set()
+    tick_until_answered(session, retry)
+    retried = session.result(retry)
+    assert retried is not None and retried.ok, retried
+    assert session.recording_id == retried.run_id
+    session._publish(force=True)
+    assert session.snapshot().recording == retried.run_id
+    session.stop()  # waits for every writer
+    ended = {m["run_id"]: m["ended"] for m in session.runs.listing()[0]}
+    assert ended.pop(retried.run_id) == "stopped"
+    assert list(ended.values()) == [ROLLED_BACK]  # the first start's run log, rolled back once it existed
 
 
 def test_the_run_log_is_opened_off_the_loop_thread(session: LiveSession, monkeypatch: pytest.MonkeyPatch) -> None:

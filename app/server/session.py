@@ -176,9 +176,11 @@ class LiveSession:
         self._tick = 0
         self._recorder: RunRecorder | None = None
         self._recorder_seq = 0  # the seq of the StartRecording that opened self._recorder
-        self._cancelled_start = 0  # the seq of a start the web side gave up on while it was opening
         #: a run log being opened by the opener thread: (its command's seq, the command, the future)
         self._opening: tuple[int, StartRecording, concurrent.futures.Future[RunRecorder]] | None = None
+        #: run logs still being opened for starts the web side gave up on (answered 503): each is rolled back
+        #: as soon as it exists, and none holds up a later start
+        self._discarding: list[concurrent.futures.Future[RunRecorder]] = []
         self._opener = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="run-opener")
         self._closing: list[RunRecorder] = []  # stopped recorders whose writers still finish
         self._record_tick = 0
@@ -317,12 +319,14 @@ class LiveSession:
             self._recorder.stop(reason)
             self._closing.append(self._recorder)
             self._recorder = None
-        if self._opening is not None:  # a run log being opened: it is closed as soon as it exists
+        opening = [self._opening[2]] if self._opening is not None else []
+        for future in opening + self._discarding:  # run logs being opened: closed as soon as they exist
             with contextlib.suppress(Exception):
-                rec = self._opening[2].result(timeout=10.0)
-                rec.stop(reason)
+                rec = future.result(timeout=10.0)
+                rec.stop(reason if future in opening else ROLLED_BACK)
                 self._closing.append(rec)
-            self._opening = None
+        self._opening = None
+        self._discarding.clear()
         for rec in self._closing:
             rec.join()
         self._closing.clear()
@@ -608,8 +612,7 @@ class LiveSession:
         except BimanualCmpError as exc:
             self.results.add(CommandResult(seq, False, str(exc), reason="input"))
             return
-        late = time.monotonic() - cmd.sent_monotonic > START_DEADLINE_S
-        if late or self._cancelled_start == seq:  # the caller gave up (or will): roll it back
+        if time.monotonic() - cmd.sent_monotonic > START_DEADLINE_S:  # the caller gave up (or will): roll back
             rec.stop(ROLLED_BACK)
             self._closing.append(rec)
             self._refuse_late_start(seq)
@@ -620,11 +623,26 @@ class LiveSession:
         self.results.add(CommandResult(seq, True, run_id=rec.run_id))
         self.event("recording", f"recording {rec.run_id}")
 
+    def _roll_back_discarded(self) -> None:
+        """Close each set-aside run log once its opener made it (a failed one left nothing to close)."""
+        pending = []
+        for future in self._discarding:
+            if not future.done():
+                pending.append(future)
+            elif future.exception() is None:
+                rec = future.result()
+                rec.stop(ROLLED_BACK)
+                self._closing.append(rec)
+        self._discarding = pending
+
     def _cancel_start(self, seq: int, cmd: CancelStart) -> None:
         """Roll back a start whose caller was answered 503: the web side's wait and the loop's deadline
         race on a loaded machine, so the start may have been adopted just after the caller gave up."""
         if self._opening is not None and self._opening[0] == cmd.start_seq:
-            self._cancelled_start = cmd.start_seq
+            # set aside: a start sent after this cancel (the caller's retry) is not refused as busy
+            self._discarding.append(self._opening[2])
+            self._opening = None
+            self._refuse_late_start(cmd.start_seq)
         elif self._recorder is not None and self._recorder_seq == cmd.start_seq:
             run_id = self._recorder.run_id
             rows = self._end_recording(ROLLED_BACK)
@@ -654,6 +672,8 @@ class LiveSession:
         cap); forget finished writers."""
         if self._opening is not None:
             self._adopt_recorder()
+        if self._discarding:
+            self._roll_back_discarded()
         rec = self._recorder
         if rec is not None and rec.ended is not None:
             self._end_recording(rec.ended)
