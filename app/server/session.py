@@ -319,11 +319,12 @@ class LiveSession:
             self._recorder.stop(reason)
             self._closing.append(self._recorder)
             self._recorder = None
-        opening = [self._opening[2]] if self._opening is not None else []
-        for future in opening + self._discarding:  # run logs being opened: closed as soon as they exist
+        # run logs being opened: closed as soon as they exist (a set-aside one as rolled back)
+        openings = [(self._opening[2], reason)] if self._opening is not None else []
+        for future, why in openings + [(f, ROLLED_BACK) for f in self._discarding]:
             with contextlib.suppress(Exception):
                 rec = future.result(timeout=10.0)
-                rec.stop(reason if future in opening else ROLLED_BACK)
+                rec.stop(why)
                 self._closing.append(rec)
         self._opening = None
         self._discarding.clear()
