@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import threading
@@ -287,6 +288,52 @@ def test_a_read_only_folder_refuses_to_start_a_recording(
     assert any(e.kind == "recording_error" for e in session.events_after(0))
 
 
+def test_a_data_folder_deleted_under_a_recording_ends_it_and_the_next_one_records(
+    tmp_path: Path,
+    robot: Robot,
+    short_cmp,
+    short_reference,  # type: ignore[no-untyped-def]
+) -> None:
+    """The finding: with the data folder deleted while a run recorded, GET /api/runs answered 500 for good
+    and every later start was refused (the runs folder was not there to hold its files)."""
+    data = tmp_path / "data"
+    session = live_on(data, robot, short_cmp, short_reference, min_free_bytes=0)
+    session.start()
+    try:
+        first = start_recording(session, decimation=1)
+        wait_ticks(lambda: session.stats.ticks, 200)
+        shutil.rmtree(data)
+        assert session.runs.listing() == ([], [])  # its runs are gone, and the list says so
+        stop = session.submit(StopRecording(first))
+        assert came_true(lambda: session.result(stop) is not None)
+        wait_until(lambda: session.snapshot().recording is None, "the deleted run never ended")
+        wait_until(  # reported, whether the writer met the deleted log before the stop or at it
+            lambda: any(
+                e.kind == "recording_error" and first in e.message and "its log was deleted" in e.message
+                for e in session.events_after(0)
+            ),
+            "the deleted run's end was not reported",
+        )
+        second = start_recording(session, decimation=10)  # into the runs folder made again
+        wait_ticks(lambda: session.stats.ticks, 200)
+        stop = session.submit(StopRecording(second))
+        assert came_true(lambda: session.result(stop) is not None)
+        wait_until(lambda: session.runs.meta(second)["status"] == "stopped", "the second run's log stayed open")
+        runs, broken = session.runs.listing()
+        assert [r["run_id"] for r in runs] == [second] and broken == []
+        csv_text = session.runs.csv_path(second).read_text()
+        assert csv_text.startswith("t_s,") and csv_text.count("\n") > 10
+        assert session.health().ready
+    finally:
+        session.stop()
+    state = ServerState(data_dir=data, runs=session.runs, status="running")
+    with TestClient(create_app(state, STATIC_DIR)) as client:  # and the API lists a folder deleted again
+        shutil.rmtree(data)
+        answer = client.get("/api/runs")
+        assert answer.status_code == 200, answer.text
+        assert answer.json()["runs"] == []
+
+
 CAPS = [({"max_bytes": 60_000}, "size cap"), ({"max_duration_s": 0.5}, "duration cap")]
 
 
@@ -319,6 +366,23 @@ def test_too_little_free_space_refuses_to_start(tmp_path: Path, robot: Robot, sh
     result = session.result(seq)
     assert result is not None and not result.ok and result.reason == "storage" and "free" in result.detail
     assert session.snapshot().recording is None and not list((tmp_path / "runs").iterdir())
+
+
+@pytest.mark.parametrize("when", ["while it records", "just before its stop"])
+def test_a_run_whose_log_is_deleted_ends_in_error_and_leaves_no_metadata(tmp_path: Path, when: str) -> None:
+    """Its metadata would list a run without its log (the runs folder, made again, would hold only that)."""
+    store = RunStore(tmp_path / "runs", RunLimits(min_free_bytes=0))
+    rec = RunRecorder(store, [Column("a", "1", "first")], {}, 1, store.limits)
+    rec.append(np.array([1.0]))
+    store.csv_path(rec.run_id).unlink()
+    if when == "while it records":  # the writer meets it at its next flush and ends the run by itself
+        wait_until(lambda: rec.ended is not None, "the writer went on into a deleted log")
+    rec.stop()
+    meta = rec.join(HANG_S)
+    assert meta["status"] == "error" and meta["ended"] == "write error: its log was deleted"
+    assert rec.failed_after_stop == (when == "just before its stop")  # the session reports that one itself
+    assert not store.meta_path(rec.run_id).exists()
+    assert store.listing() == ([], [])
 
 
 def test_a_stuck_writer_never_blocks_the_hand_off(tmp_path: Path) -> None:

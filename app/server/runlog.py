@@ -144,10 +144,26 @@ class RunStore:
         """The cached exports of a run (app.server.artefacts keeps them in ``exports/``)."""
         return list((self.folder / "exports").glob(f"{check_run_id(run_id)}.*"))
 
+    def ensure_folder(self) -> None:
+        """Make the runs folder again if it was deleted while the server ran (by hand, or with the whole
+        data folder): its runs are gone, and the next recording goes into the new folder.
+
+        Raises:
+            StorageError: it cannot be made (a read-only or vanished parent).
+        """
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StorageError(f"the runs folder is gone and cannot be made again: {reason_of(exc)}") from exc
+
     # -- the index ---------------------------------------------------------------------------------
     def _refresh(self) -> None:
         """Bring the index up to date: names only when the folder changed, each file when it changed."""
-        mtime = self.folder.stat().st_mtime_ns
+        try:
+            mtime = self.folder.stat().st_mtime_ns
+        except FileNotFoundError:  # deleted under the server: no run is left, and the folder is made again
+            self.ensure_folder()
+            mtime = self.folder.stat().st_mtime_ns
         if mtime != self._folder_mtime_ns:
             names = {p.stem for p in self.folder.glob("run-*.json") if RUN_ID_PATTERN.fullmatch(p.stem)}
             for gone in set(self._index) - names:
@@ -450,6 +466,7 @@ class RunRecorder:
             raise InputError(f"decimation must be an integer in [1, 1000], got {decimation!r}")
         self.store = store
         self.limits = limits or store.limits
+        store.ensure_folder()
         free = shutil.disk_usage(store.folder).free
         if free < self.limits.min_free_bytes:
             raise StorageError(
@@ -469,6 +486,8 @@ class RunRecorder:
         self._dropped = 0
         self._stop = threading.Event()
         self._stop_reason = "stopped"
+        self._log_deleted = False  # its CSV was deleted under the writer (see _check_log_in_place)
+        self._ended_before_stop = False  # the writer had ended it by itself when it was asked to stop
         self._meta: dict[str, Any] = {
             "run_id": self.run_id,
             "status": "recording",
@@ -514,9 +533,16 @@ class RunRecorder:
     def stop(self, reason: str = "stopped") -> int:
         """Ask the writer to finish (never blocks: safe in the control loop); returns the rows it got in all."""
         total = self.rows_written + self._queue.qsize()
+        self._ended_before_stop = self.ended is not None
         self._stop_reason = reason
         self._stop.set()
         return total
+
+    @property
+    def failed_after_stop(self) -> bool:
+        """Its writer finished with an error that came after it was asked to stop (the last rows could not
+        be written, or its log had been deleted), which no one was told of while it recorded."""
+        return self.done and self.error is not None and not self._ended_before_stop
 
     def join(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Wait until the file and its metadata are complete; return the final metadata."""
@@ -563,6 +589,7 @@ class RunRecorder:
             except queue.Empty:
                 if stopping:
                     self._csv.flush()
+                    self._check_log_in_place()
                     return "stopped"
             else:
                 line = ",".join(f"{v:.6g}" for v in row) + "\n"
@@ -572,6 +599,7 @@ class RunRecorder:
             now = time.monotonic()
             if now - last_flush >= FLUSH_S:
                 self._csv.flush()
+                self._check_log_in_place()
                 self._meta.update(rows=self.rows_written, dropped_rows=self._dropped, bytes=self.bytes_written)
                 write_json_atomic(self.store.meta_path(self.run_id), self._meta)
                 last_flush = now
@@ -581,7 +609,23 @@ class RunRecorder:
                 self.ended = f"duration cap ({limits.max_duration_s:g} s)"
             if self.ended is not None and not stopping:
                 self._csv.flush()
+                self._check_log_in_place()
                 return "capped"
+
+    def _check_log_in_place(self) -> None:
+        """Raise if the run's CSV is no longer the file being written (deleted by hand, or with the whole data
+        folder): its rows would go nowhere, and metadata written now would list a run without its log.
+
+        Raises:
+            OSError: the log was deleted or replaced.
+        """
+        try:
+            here = os.path.samestat(os.fstat(self._csv.fileno()), os.stat(self.store.csv_path(self.run_id)))
+        except FileNotFoundError:
+            here = False
+        if not here:
+            self._log_deleted = True
+            raise OSError(errno.ENOENT, "its log was deleted")
 
     def _finish(self, status: RunStatus) -> None:
         self._dropped += self._queue.qsize()  # handed over but never written
@@ -594,6 +638,12 @@ class RunRecorder:
             ended=self.ended or self._stop_reason,
             error=self.error,
         )
+        if self._log_deleted:  # and its metadata goes too: the list would offer a run without its log
+            with contextlib.suppress(OSError):
+                self.store.meta_path(self.run_id).unlink()
+            log.warning("recording %s ended: its log was deleted", self.run_id)
+            self.done = True
+            return
         try:
             write_json_atomic(self.store.meta_path(self.run_id), self._meta)
         except OSError as exc:

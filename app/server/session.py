@@ -680,6 +680,9 @@ class LiveSession:
             self._end_recording(rec.ended)
             self.event("recording_error" if rec.error else "recording", f"{rec.run_id} ended: {rec.ended}")
         if self._closing and self._tick % 100 == 0:
+            for r in self._closing:
+                if r.failed_after_stop:
+                    self.event("recording_error", f"{r.run_id} ended: {r.ended}")
             self._closing = [r for r in self._closing if not r.done]
 
     def _reset(self) -> None:
