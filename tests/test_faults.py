@@ -519,6 +519,40 @@ def test_a_killed_loop_process_is_restarted_and_its_recording_marked(remote: Ses
 
 
 @pytest.mark.slow
+def test_a_loop_process_starts_again_with_its_cmp_when_the_data_folder_is_gone(
+    robot: Robot,
+    short_cmp,
+    tmp_path: Path,  # type: ignore[no-untyped-def]
+) -> None:
+    """The finding: with the data folder deleted while the server ran, a loop process that died was started
+    again from the CMP's file, which was gone. It died four times, the loop failed for good, and the
+    restart that health recommends failed the same way."""
+    data = tmp_path / "data"
+    path = data / cmp_filename(2.5, False)
+    data.mkdir()
+    short_cmp[0].save(path)
+    proc = SessionProcess(robot, path, RunStore(data / "runs"))
+    proc.start()
+    try:
+        shutil.rmtree(data)
+        for attempt, cmp_name in enumerate((path.stem, "carried")):
+            if attempt == 1:  # the CMP a SetCmp sent is the one a loop started again runs
+                proc.carry_cmp(cmp_name, short_cmp[0])
+            old_pid, restarts = proc.pid, proc.restart_count
+            assert old_pid is not None
+            os.kill(old_pid, signal.SIGKILL)
+            assert came_true(lambda: proc.pid != old_pid and proc.health().ready), proc.health()  # noqa: B023
+            assert proc.restart_count == restarts + 1
+            assert proc.snapshot().cmp == cmp_name
+            wait_ticks(lambda: proc.snapshot().tick, 200)
+        proc.restart()  # and the restart a user asks for
+        assert came_true(lambda: proc.health().ready), proc.health()
+        assert proc.snapshot().cmp == "carried"
+    finally:
+        proc.stop()
+
+
+@pytest.mark.slow
 def test_a_stalled_loop_process_is_reported_then_replaced(remote: SessionProcess) -> None:
     assert came_true(lambda: remote.health().ready), remote.health()  # (the shared loop may be restarting)
     pid, restarts = remote.pid, remote.restart_count

@@ -49,6 +49,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from app.cmp import CMP
 from app.control import ControllerConfig, reference_from_cmp
 from app.errors import InputError
 from app.robot import ARMS, Robot, RobotConfig
@@ -121,7 +122,9 @@ def _on_sigterm(signum: int, frame: FrameType | None) -> None:
 class LoopSpec:
     """What the loop process needs to start (picklable: it crosses into the child).
 
-    cmp_path: the CMP file; runs_folder: where recordings go; load_kg, redundant: the plant's
+    cmp, cmp_name: the CMP the loop runs and its name (the CMP itself, not its file: a data folder deleted
+    or a file damaged while the server runs cannot keep a dead loop from starting again); runs_folder:
+    where recordings go; load_kg, redundant: the plant's
     RobotConfig; limits: the recording limits; parent_pid: the server process, whose death ends the loop;
     run_t0_s: where the run's monotonic time goes on from (the last one a dead child published);
     compare: compare mode's rigs (app.server.compare), empty for one rig;
@@ -131,7 +134,8 @@ class LoopSpec:
         mode into a child started again; switched: the switches of compare mode made so far.
     """
 
-    cmp_path: str
+    cmp: CMP
+    cmp_name: str
     runs_folder: str
     load_kg: float
     redundant: bool
@@ -167,12 +171,10 @@ def _child(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any) -> Non
 
 
 def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = None) -> None:
-    from app.cmp import CMP
-
     raise_priority()
     parent_pid, limits = spec.parent_pid, spec.limits
     robot = Robot(RobotConfig(redundant=spec.redundant, load_kg=spec.load_kg))
-    cmp = CMP.load(spec.cmp_path, expected_model_hash=robot.model_hash)
+    cmp = spec.cmp
     runs = RunStore(Path(spec.runs_folder), limits)
     # the reference needs only the kinematics and the pseudo-inverse, which the server waited for before it
     # launched this process: built now, while the gate may still be closed
@@ -190,7 +192,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
         reference=reference,
         limits=limits,
         beat=TickBeat(beat),
-        cmp_name=Path(spec.cmp_path).stem,
+        cmp_name=spec.cmp_name,
         run_t0_s=spec.run_t0_s,
         compare=spec.compare,
         config=spec.config,
@@ -327,7 +329,8 @@ class SessionProcess:
 
     Args:
         robot: the model (the child builds its own from the same config).
-        cmp_path: the CMP file the child loads (again at every restart).
+        cmp_path: the CMP file, read once, here: the child gets the CMP itself, at every restart too (see
+            carry_cmp).
         runs: the runs folder (the child writes, this side marks interrupted runs).
         limits: recording limits passed to the child.
         compare: compare mode's rigs (app.server.compare), empty for one rig.
@@ -351,7 +354,9 @@ class SessionProcess:
         self._gate = gate
         self.runs = runs
         self.limits = limits or runs.limits
-        self._cmp_path = cmp_path
+        # the CMP every child starts with (checked here, once; Raises StorageError, ModelMismatchError)
+        self._cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
+        self._cmp_name = cmp_path.stem
         self.compare = tuple(compare)
         self._ctx = mp.get_context("spawn")  # no fork of a threaded server
         self._snapshot: Snapshot | None = None
@@ -442,15 +447,14 @@ class SessionProcess:
         compare: tuple[RigSpec, ...],
         config: ControllerConfig | None = None,
         payload_kg: tuple[float, float] | None = None,
-        cmp_path: Path | None = None,
         timeout_s: float = 60.0,
     ) -> bool:
         """Run the loop with other rigs: compare mode's (the main one first), or one rig for ``()``.
 
         The running child switches (SwitchRigs: a recording in progress is stopped first, the switch
         its reason). A child started again later runs these rigs too, with the controller settings
-        config (the main rig's), the payload per arm [kg] and the CMP file cmp_path (None: the same as
-        before), all as they were at the switch. Waits until the child published the new rigs' first
+        config (the main rig's) and the payload per arm [kg], both as they were at the switch, and the
+        CMP it last ran (carry_cmp). Waits until the child published the new rigs' first
         state (at most timeout_s [s]); health says "restarting" meanwhile.
 
         Returns:
@@ -471,8 +475,6 @@ class SessionProcess:
                 self._switches += 1
                 target = self._switches
                 self.compare, self._config, self._payload_kg = tuple(compare), config, payload_kg
-                if cmp_path is not None:
-                    self._cmp_path = cmp_path
                 rigs = describe_rigs(self.compare)
                 why = f"compare mode is switched: the control loop runs {rigs} from the task's start"
                 self._switch = (target, why)
@@ -488,6 +490,11 @@ class SessionProcess:
             return self._published_switch >= target
         finally:
             self._switch_lock.release()
+
+    def carry_cmp(self, name: str, cmp: CMP) -> None:
+        """The CMP a child started again runs from now on: the one a SetCmp just sent it (name and CMP)."""
+        with self._restart_lock:
+            self._cmp, self._cmp_name = cmp, name
 
     @property
     def pid(self) -> int | None:
@@ -517,7 +524,8 @@ class SessionProcess:
             target=_child,
             args=(
                 LoopSpec(
-                    str(self._cmp_path),
+                    self._cmp,
+                    self._cmp_name,
                     str(self.runs.folder),
                     self.robot.config.load_kg,
                     self.robot.config.redundant,

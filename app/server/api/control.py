@@ -24,7 +24,7 @@ from fastapi import APIRouter, HTTPException, Request, Response
 from app.control import VARIANTS, ControllerConfig, Gains, Switches, VftTranslation, reference_from_cmp, variant_of
 from app.control.config import ExpectedTorque
 from app.errors import BimanualCmpError, InputError, ModelMismatchError
-from app.server.api.cmps import CMP_NAME_PATTERN, cache_of, stored_cmp
+from app.server.api.cmps import cache_of, stored_cmp
 from app.server.api.common import (
     CommandSession,
     Session,
@@ -191,11 +191,8 @@ def switch_compare(state: ServerState, text: str) -> CompareSwitched:
         expected_torque=cast(ExpectedTorque, snap.expected_torque),
         vft_translation=cast(VftTranslation, snap.vft_translation),
     )
-    running = state.data_dir / f"{snap.cmp}.npz" if CMP_NAME_PATTERN.fullmatch(snap.cmp) else None
-    try:  # the running CMP's file, for a loop started again later (None: the one it started with)
-        published = s.switch_compare(
-            specs, config, snap.load_kg, running if running is not None and running.is_file() else None, RESTART_WAIT_S
-        )
+    try:
+        published = s.switch_compare(specs, config, snap.load_kg, RESTART_WAIT_S)
     except InputError as exc:  # another switch is under way
         raise HTTPException(status_code=409, detail=str(exc)) from exc
     except RuntimeError as exc:  # no loop runs to be switched
@@ -283,4 +280,6 @@ def post_cmp(state: State, request: Request, body: CmpRequest, response: Respons
     if cmp.model_hash != s.robot.model_hash:
         raise ModelMismatchError(f"the CMP {body.name!r} was recorded with another robot model")
     applied = submit(s, SetCmp(body.name, cmp.load_kg, reference_from_cmp(s.robot, cmp)))
+    if isinstance(s, SessionProcess):  # and a loop started again (after a crash, a restart) runs it too
+        s.carry_cmp(body.name, cmp)
     return CmpResponse(cmp=s.snapshot().cmp, applied=applied, queued=queued(response, applied))
