@@ -354,9 +354,9 @@ class SessionProcess:
         self._gate = gate
         self.runs = runs
         self.limits = limits or runs.limits
-        # the CMP every child starts with (checked here, once; Raises StorageError, ModelMismatchError)
-        self._cmp = CMP.load(cmp_path, expected_model_hash=robot.model_hash)
-        self._cmp_name = cmp_path.stem
+        # (name, CMP) every child starts with, checked here once (raises StorageError, ModelMismatchError);
+        # replaced whole by carry_cmp, so a child spawned meanwhile gets one or the other, never a mix
+        self._cmp = (cmp_path.stem, CMP.load(cmp_path, expected_model_hash=robot.model_hash))
         self.compare = tuple(compare)
         self._ctx = mp.get_context("spawn")  # no fork of a threaded server
         self._snapshot: Snapshot | None = None
@@ -494,7 +494,7 @@ class SessionProcess:
     def carry_cmp(self, name: str, cmp: CMP) -> None:
         """The CMP a child started again runs from now on: the one a SetCmp just sent it (name and CMP)."""
         with self._restart_lock:
-            self._cmp, self._cmp_name = cmp, name
+            self._cmp = (name, cmp)
 
     @property
     def pid(self) -> int | None:
@@ -520,12 +520,13 @@ class SessionProcess:
         commands: Any = self._ctx.Queue(maxsize=10_000)
         out: Any = self._ctx.Queue(maxsize=120)
         beat = self._ctx.RawArray("d", 2)
+        cmp_name, cmp = self._cmp
         proc = self._ctx.Process(
             target=_child,
             args=(
                 LoopSpec(
-                    self._cmp,
-                    self._cmp_name,
+                    cmp,
+                    cmp_name,
                     str(self.runs.folder),
                     self.robot.config.load_kg,
                     self.robot.config.redundant,
