@@ -268,22 +268,6 @@ WAIT_FRAMES_SCRIPT = """(n) => new Promise((resolve) => {
 })"""
 
 
-def click_now(control: Any) -> None:
-    """Click a control of a page that shows the 3D scene once it is visible and enabled, without Playwright's
-    further wait for two animation frames in which its box stays put (its stability check).
-
-    On such a page each frame costs software WebGL about half a second of CPU, so that wait alone took
-    one to three seconds a click on an idle machine and tens of seconds on a loaded one (the scene panel's
-    six switch clicks took 166-230 s in loaded CI runs). The panel's controls do not move; a click that
-    missed its control changes nothing, which the test's next check sees.
-    """
-    from playwright.sync_api import expect
-
-    expect(control).to_be_visible(timeout=UI_HANG_MS)
-    expect(control).to_be_enabled(timeout=UI_HANG_MS)
-    control.click(force=True, timeout=UI_HANG_MS)
-
-
 def wait_frames(page: Any, n: int = SCENE_SETTLE_FRAMES) -> None:
     """Return once the page has rendered n more animation frames (held to TEST_FRAME_HZ by chromium())."""
     page.evaluate(WAIT_FRAMES_SCRIPT, n)

@@ -31,7 +31,6 @@ from serving import (
     UI_HANG_MS,
     Served,
     chromium,
-    click_now,
     set_playing,
     wait_frames,
     wait_until,
@@ -216,12 +215,12 @@ def test_dragging_each_handle_pushes_that_arm(scene_page: Page, server: Server, 
 def test_each_switch_in_the_scene_panel_toggles_the_controller(scene_page: Page, server: Server) -> None:
     for name in ("tau_rec", "tau_biman", "tau_vft"):
         before = server.state()["switches"][name]
-        click_now(scene_page.get_by_label(name, exact=True))
+        scene_page.get_by_label(name, exact=True).click()
         wait_until(
             lambda: server.state()["switches"][name] != before,  # noqa: B023 (called at once)
             f"clicking {name} in the scene did not change the controller",
         )
-        click_now(scene_page.get_by_label(name, exact=True))  # and back
+        scene_page.get_by_label(name, exact=True).click()  # and back
         wait_until(
             lambda: server.state()["switches"][name] == before,  # noqa: B023 (called at once)
             f"clicking {name} again did not switch it back",
@@ -232,7 +231,7 @@ def test_each_switch_in_the_scene_panel_toggles_the_controller(scene_page: Page,
 @pytest.mark.parametrize("button", ["Push", "Replay the paper's push"])
 def test_scripted_pushes_from_the_scene(scene_page: Page, server: Server, button: str) -> None:
     seq = server.last_seq()
-    click_now(scene_page.get_by_role("button", name=button, exact=True))
+    scene_page.get_by_role("button", name=button, exact=True).click()
     # the loop's time counts from when the loop applied the push (a loaded browser and web side may take
     # seconds to bring the click there)
     pushes = wait_until(
