@@ -486,7 +486,7 @@ class RunRecorder:
         self._dropped = 0
         self._stop = threading.Event()
         self._stop_reason = "stopped"
-        self._log_deleted = False  # its CSV was deleted under the writer (see _check_log_in_place)
+        self._log_deleted = False  # its CSV was deleted under the writer (see _flush)
         self._ended_before_stop = False  # the writer had ended it by itself when it was asked to stop
         self._meta: dict[str, Any] = {
             "run_id": self.run_id,
@@ -588,8 +588,7 @@ class RunRecorder:
                 row = self._queue.get(timeout=0 if stopping else FLUSH_S)
             except queue.Empty:
                 if stopping:
-                    self._csv.flush()
-                    self._check_log_in_place()
+                    self._flush()
                     return "stopped"
             else:
                 line = ",".join(f"{v:.6g}" for v in row) + "\n"
@@ -598,8 +597,7 @@ class RunRecorder:
                 self.bytes_written += len(line)
             now = time.monotonic()
             if now - last_flush >= FLUSH_S:
-                self._csv.flush()
-                self._check_log_in_place()
+                self._flush()
                 self._meta.update(rows=self.rows_written, dropped_rows=self._dropped, bytes=self.bytes_written)
                 write_json_atomic(self.store.meta_path(self.run_id), self._meta)
                 last_flush = now
@@ -608,17 +606,18 @@ class RunRecorder:
             elif now - self._started >= limits.max_duration_s:
                 self.ended = f"duration cap ({limits.max_duration_s:g} s)"
             if self.ended is not None and not stopping:
-                self._csv.flush()
-                self._check_log_in_place()
+                self._flush()
                 return "capped"
 
-    def _check_log_in_place(self) -> None:
-        """Raise if the run's CSV is no longer the file being written (deleted by hand, or with the whole data
-        folder): its rows would go nowhere, and metadata written now would list a run without its log.
+    def _flush(self) -> None:
+        """Flush the CSV, then raise if it is no longer the file being written (deleted by hand, or with the
+        whole data folder): its rows would go nowhere, and metadata written now would list a run without its
+        log.
 
         Raises:
-            OSError: the log was deleted or replaced.
+            OSError: a write error, or the log was deleted or replaced.
         """
+        self._csv.flush()
         try:
             here = os.path.samestat(os.fstat(self._csv.fileno()), os.stat(self.store.csv_path(self.run_id)))
         except FileNotFoundError:
