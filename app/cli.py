@@ -381,6 +381,12 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[t
         help="compare mode: one rig per variant (e.g. rec,biman,entire), stepped in lockstep under the same push; "
         "the first is the main rig",
     )
+    p.add_argument(
+        "--no-shadows",
+        dest="shadows",
+        action="store_false",
+        help="lights without shadows: a browser with no GPU (software WebGL) draws the scene about 3x faster",
+    )
     p.add_argument("--runs-keep", type=positive_int, default=d.keep_runs, help="keep at most this many runs")
     p.add_argument(
         "--runs-keep-mb", type=positive_float, default=d.keep_bytes / MIB, help="keep at most this much of runs [MiB]"
@@ -569,6 +575,7 @@ def cmd_serve(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         load_kg=args.load,
         max_scene_clients=args.max_scene_clients,
         compare=args.compare,
+        shadows=args.shadows,
     )
     return serve(options)
 

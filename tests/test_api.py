@@ -50,6 +50,7 @@ from serving import (
 from app.bench.server import CAMERA_MESSAGE, SceneClient, decode_window, free_port
 from app.cli import main as cli_main
 from app.robot import Robot
+from app.server.app import ServeOptions
 from app.server.columns import log_columns
 from app.server.scene.meshes import POSE_DEADBAND, POSE_DEADBAND_M
 
@@ -817,6 +818,17 @@ def test_serve_refuses_bad_flags_before_starting(args: list[str], capsys: pytest
     assert "error:" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("args", "shadows"), [([], True), (["--no-shadows"], False)])
+def test_serve_passes_its_flags_on_to_the_server(
+    args: list[str], shadows: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    given: list[ServeOptions] = []
+    monkeypatch.setattr("app.server.app.serve", lambda options: given.append(options) or 0)
+    assert cli_main(["serve", "--port", "8123", "--max-scene-clients", "3", *args]) == 0
+    (options,) = given
+    assert (options.port, options.max_scene_clients, options.shadows) == (8123, 3, shadows)
+
+
 # -- the process ----------------------------------------------------------------------------------
 # The refusals happen before anything starts, so they run in-process through the CLI (fast); in a
 # thread, so that a server that wrongly starts fails the test instead of blocking it.
@@ -847,7 +859,7 @@ def test_busy_port_is_refused(server: Server, tmp_path: Path, capsys: pytest.Cap
 class BusyScene:
     """Stands in for app.server.scene.SceneServer when its port is taken (start raises RuntimeError)."""
 
-    def __init__(self, state: object, host: str, port: int, n_rigs: int = 1) -> None:
+    def __init__(self, state: object, host: str, port: int, n_rigs: int = 1, shadows: bool = True) -> None:
         self.port = port
 
     def start(self) -> int:

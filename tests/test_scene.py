@@ -294,6 +294,34 @@ def test_start_reports_the_port_and_builds_every_body_once_the_session_appears(
     assert state.viser_port is None
 
 
+@pytest.mark.parametrize(("options", "shadows"), [({}, True), ({"shadows": False}, False)])
+def test_a_client_gets_the_default_lights_with_shadows_unless_they_are_off(
+    state: ServerState, options: dict[str, bool], shadows: bool
+) -> None:
+    """Shadows by default; ``serve --no-shadows`` (shadows=False) reaches the browser as lights that cast none."""
+    port = free_port()
+    scene = SceneServer(state, "127.0.0.1", port, **options)
+    lights: list[dict[str, Any] | None] = []
+
+    async def first_lights() -> None:
+        client = SceneClient(port, origin=None, path="", headers={PROXY_HEADER: PROXY_SECRET})
+        await client.connect()
+        await client.send_camera()
+        deadline = time.monotonic() + HANG_S
+        while client.lights is None and time.monotonic() < deadline:
+            await client.receive(0.1)
+        lights.append(client.lights)
+        await client.close()
+
+    try:
+        scene.start()
+        asyncio.run(first_lights())
+    finally:
+        scene.stop()
+    assert lights[0] is not None, "the client was sent no lights"
+    assert (lights[0]["enabled"], lights[0]["cast_shadow"]) == (True, shadows)
+
+
 def test_with_no_client_connected_the_update_thread_sends_nothing_until_one_comes(
     session: LiveSession, state: ServerState, monkeypatch: pytest.MonkeyPatch
 ) -> None:

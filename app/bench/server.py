@@ -124,6 +124,8 @@ class SceneClient:
         #: GUI inputs by label: (uuid, the creation message); transform controls by name: owner.
         self.gui: dict[str, tuple[str, dict[str, Any]]] = {}
         self.controls: dict[str, str] = {}
+        #: the last default-lights message (its "enabled" and "cast_shadow"), None before one came
+        self.lights: dict[str, Any] | None = None
 
     async def connect(self) -> None:
         """Open the websocket (raises websockets' InvalidStatus when the handshake is refused)."""
@@ -151,7 +153,8 @@ class SceneClient:
         await self.send(CAMERA_MESSAGE)
 
     async def receive(self, timeout_s: float) -> int:
-        """Take messages for up to timeout_s [s], noting GUI inputs and transform controls; returns windows."""
+        """Take messages for up to timeout_s [s], noting GUI inputs, transform controls and the lights;
+        returns windows."""
         windows = 0
         end = time.monotonic() + timeout_s
         while (left := end - time.monotonic()) > 0:
@@ -209,6 +212,8 @@ class SceneClient:
                 self.gui[str(m["props"]["label"])] = (str(m["uuid"]), m)
             elif kind == "TransformControlsMessage" and "name" in m:
                 self.controls[str(m["name"])] = str(m.get("owner", ""))
+            elif kind == "EnableLightsMessage":
+                self.lights = m
 
 
 async def _scene_client(

@@ -91,7 +91,7 @@ def url_host(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
-def start_scene(state: ServerState, host: str, port: int, n_rigs: int = 1) -> Scene | None:
+def start_scene(state: ServerState, host: str, port: int, n_rigs: int = 1, shadows: bool = True) -> Scene | None:
     """Start the 3D scene on host:port and record its port in state; None if there is no scene module.
 
     Raises:
@@ -104,7 +104,7 @@ def start_scene(state: ServerState, host: str, port: int, n_rigs: int = 1) -> Sc
     except ImportError as exc:
         log.warning("no 3D scene (app.server.scene cannot be imported: %s); serving without it", exc)
         return None
-    scene = SceneServer(state, host, port, n_rigs)
+    scene = SceneServer(state, host, port, n_rigs, shadows)
     state.viser_port = scene.start()  # guarded: only the proxy passes its handshake, no share handlers
     state.scene_path = SCENE_PATH
     return scene
@@ -229,6 +229,8 @@ class ServeOptions:
         load_kg: the load per arm [kg] (learned, or generalized from a learned family: run_session).
         max_scene_clients: scene websockets forwarded at once; more are refused (code 1013, the reason).
         compare: compare mode's rigs (app.server.compare), the main one first; empty: one rig.
+        shadows: whether the scene's lights cast shadows (a browser rendering WebGL in software draws a
+            frame about three times faster without them).
     """
 
     host: str = "127.0.0.1"
@@ -242,6 +244,7 @@ class ServeOptions:
     load_kg: float = DEFAULT_LOAD_KG
     max_scene_clients: int = DEFAULT_MAX_SCENE_CLIENTS
     compare: tuple[RigSpec, ...] = ()
+    shadows: bool = True
 
 
 def start_compiler(redundant: bool) -> TickCompiler:
@@ -313,7 +316,7 @@ def serve(options: ServeOptions) -> int:
 
     started = False
     try:
-        scene = start_scene(state, INTERNAL_HOST, options.viser_port, max(len(options.compare), 1))
+        scene = start_scene(state, INTERNAL_HOST, options.viser_port, max(len(options.compare), 1), options.shadows)
         started = True
     except RuntimeError as exc:
         sock.close()

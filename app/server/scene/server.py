@@ -91,6 +91,8 @@ class SceneServer:
         state: the server's shared state; ``state.session`` may still be None when started.
         host: interface to listen on (loopback: the main port proxies it, see app.server.proxy).
         port: TCP port; 0 lets the OS choose one.
+        n_rigs: how many rigs the first camera frames (compare mode's, known from the start).
+        shadows: whether the default lights cast shadows (``serve --no-shadows`` turns them off).
 
     Attributes:
         handles: every client's force handles and spring stiffness.
@@ -98,8 +100,9 @@ class SceneServer:
         nodes: the robot's scene nodes (after the build).
     """
 
-    def __init__(self, state: ServerState, host: str, port: int, n_rigs: int = 1) -> None:
+    def __init__(self, state: ServerState, host: str, port: int, n_rigs: int = 1, shadows: bool = True) -> None:
         self._state = state
+        self._shadows = shadows  # whether the default lights cast shadows (serve --no-shadows)
         self._n_rigs = n_rigs  # compare mode's rigs, known from the start: the first camera frames them all
         self._host = host
         self._port = port
@@ -169,8 +172,10 @@ class SceneServer:
         # viser lights PBR materials with a default HDRI environment. Our meshes are plain matte colours:
         # with and without it the scene looked the same in our screenshots, and a browser rendering WebGL
         # in software (no GPU) spent about 5 s prefiltering it before its first frame, with every click and
-        # key waiting behind it. The default lights and their shadows stay.
+        # key waiting behind it. The default lights stay, with their shadows unless told otherwise: such a
+        # browser drew a frame of this scene in 760 ms of CPU with them and in 220 ms without.
         server.scene.configure_environment_map(hdri=None)
+        server.scene.configure_default_lights(cast_shadow=self._shadows)
         server.on_client_connect(self._on_client_connect)
         server.on_client_disconnect(self._on_client_disconnect)
         self.gui.build_status(server.gui)
