@@ -30,6 +30,10 @@
     sceneShown: false,
     paused: false,
     playing: true,
+    // pause, resume, play, stop, reset and step requests in flight, and how many have answered: metrics
+    // asked for before an answer, or while one is in flight, may predate it and set neither paused nor playing
+    controlsInFlight: 0,
+    controlsDone: 0,
     recording: null,
     switchPending: 0,
     lastEvent: 0,
@@ -360,6 +364,7 @@
   async function pollMetrics() {
     if (!ui.ready) return;
     let m;
+    const controlsDone = ui.controlsDone;
     try {
       m = await api("GET", "/api/metrics");
     } catch (err) {
@@ -386,11 +391,11 @@
       SWITCHES.forEach((name) => { $(`sw-${name}`).checked = Boolean(m.switches[name]); });
     }
     $("variant").textContent = m.variant ? `variant ${m.variant}` : "custom";
-    ui.paused = m.paused;
-    ui.playing = m.playing;
-    $("btn-pause").textContent = m.paused ? LABELS.resume : LABELS.pause;
-    $("btn-play").textContent = m.playing ? LABELS.stop : LABELS.play;
-    $("btn-step").disabled = !m.paused;
+    if (ui.controlsInFlight === 0 && controlsDone === ui.controlsDone) {
+      ui.paused = m.paused;
+      ui.playing = m.playing;
+    }
+    showPlayback();
     showHold(m);
     if (m.recording !== ui.recording) {
       ui.recording = m.recording;
@@ -712,20 +717,47 @@
     $("compare-list").addEventListener("input", () => { ui.compareEdited = true; });
   }
 
-  async function control(action) {
+  // The pause and play buttons' labels and the step button, from what the page holds as the loop's state.
+  function showPlayback() {
+    $("btn-pause").textContent = ui.paused ? LABELS.resume : LABELS.pause;
+    $("btn-play").textContent = ui.playing ? LABELS.stop : LABELS.play;
+    $("btn-step").disabled = !ui.paused;
+  }
+
+  // The loop's commands from this page, sent one after the other in the order they were given: two on
+  // separate connections at once could reach the server the other way round.
+  let controlChain = Promise.resolve();
+
+  function control(action) {
     const name = LABELS[action] || action;
     if (action === "step" && !ui.paused) {
       say("Step: pause first (space), then . steps one control tick", "error");
-      return;
+      return controlChain;
     }
-    try {
-      const r = await api("POST", "/api/control", { action });
-      ui.paused = r.paused;
-      ui.playing = r.playing;
-      say(`${name}: ${ack(r)}`, "ok");
-    } catch (err) {
-      say(`${name} refused: ${err.message}`, "error");
-    }
+    // A pause, resume, play or stop counts at once: Space (or the button) pressed again before the answer,
+    // or before the next metrics, asks for the other one, as the user means, instead of the same one again.
+    const asked = { pause: ["paused", true], resume: ["paused", false], play: ["playing", true], stop: ["playing", false] }[action];
+    if (asked) ui[asked[0]] = asked[1];
+    ui.controlsInFlight += 1;
+    const send = async () => {
+      try {
+        const r = await api("POST", "/api/control", { action });
+        if (ui.controlsInFlight === 1) { // the last one given: its answer is the state (a queued one's: as asked)
+          ui.paused = r.paused;
+          ui.playing = r.playing;
+          if (asked) ui[asked[0]] = asked[1];
+        }
+        say(`${name}: ${ack(r)}`, "ok");
+      } catch (err) {
+        say(`${name} refused: ${err.message}`, "error");
+      } finally {
+        ui.controlsInFlight -= 1;
+        ui.controlsDone += 1;
+        showPlayback();
+      }
+    };
+    controlChain = controlChain.then(send);
+    return controlChain;
   }
 
   function showPushError(text) {

@@ -18,10 +18,18 @@
     variants = enumOf((schema && schema.components && schema.components.schemas) || {}, "SwitchesRequest", "variant");
   });
 
-  window.addEventListener("keydown", async (ev) => {
+  // One key's requests after the last key's have been answered: Space pressed twice at once reads the
+  // state the first press left, so it resumes instead of pausing again.
+  let keyChain = Promise.resolve();
+
+  window.addEventListener("keydown", (ev) => {
     const action = keyAction(ev, false, variants.length);
     if (!action) return;
     ev.preventDefault();
+    keyChain = keyChain.then(() => act(action)).catch((err) => console.warn("key:", err)); // the next key still acts
+  });
+
+  async function act(action) {
     if (action.control) {
       let asked = action.control;
       if (asked === "pause") { // Space: pause or resume what the loop does now (another client may have changed it)
@@ -34,5 +42,5 @@
     } else {
       await call("POST", "/api/switches", { variant: variants[action.variant] });
     }
-  });
+  }
 })();

@@ -9,6 +9,7 @@ geometry tests of the link handles run without a browser.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -330,6 +331,44 @@ def test_the_signal_picker_plots_any_column_per_arm_or_joint(page: Page, server:
         server.post("/api/control", {"action": "reset"})
 
 
+class ControlRequests:
+    """The actions of a page's POST /api/control requests, in the order the page sends them."""
+
+    def __init__(self, page: Page) -> None:
+        self.page, self.asked = page, list[str]()
+        page.on("request", self._note)
+
+    def _note(self, request: Any) -> None:
+        if request.url.endswith("/api/control") and request.method == "POST":
+            self.asked.append(str(json.loads(request.post_data or "{}").get("action", "")))
+
+    def heard(self, n: int) -> bool:
+        """Whether n requests were sent (after letting Playwright's sync API deliver the page's events)."""
+        self.page.wait_for_timeout(20)
+        return len(self.asked) >= n
+
+    def close(self) -> None:
+        self.page.remove_listener("request", self._note)
+
+
+@pytest_browser
+def test_space_pressed_twice_at_once_pauses_then_resumes(page: Page, server: Server) -> None:
+    """The second Space comes before the page has the first one's answer (or newer metrics): it still
+    resumes. Before, the page toggled by the state it last heard of and asked to pause twice."""
+    page.locator("body").click(position={"x": 5, "y": 5})
+    assert not server.state()["paused"]
+    controls = ControlRequests(page)
+    try:
+        page.keyboard.press("Space")
+        page.keyboard.press("Space")
+        server.wait("both requests", lambda: controls.heard(2))
+    finally:
+        controls.close()
+    assert controls.asked == ["pause", "resume"]
+    server.wait("the loop running again", lambda: not server.state()["paused"])
+    server.wait("the button offering a pause", lambda: page.locator("#btn-pause").inner_text() == LABELS["pause"])
+
+
 @pytest_browser
 def test_keys_pause_step_reset_push_and_pick_variants(page: Page, server: Server) -> None:
     listed = [[k, w] for k, w in page.evaluate("window.demoPage.keys")]
@@ -550,6 +589,13 @@ def test_keys_work_on_the_standalone_scene_page(browser: Browser, server: Server
             lambda: page.keyboard.press(str(len(names))),
             lambda: server.state()["variant"] == names[-1],
         )
+        # Space twice at once: the second press reads the state the first one left (it pauses, then resumes)
+        controls = ControlRequests(page)
+        page.keyboard.press("Space")
+        page.keyboard.press("Space")
+        server.wait("both requests", lambda: controls.heard(2))
+        assert controls.asked == (["resume", "pause"] if was else ["pause", "resume"])
+        server.wait("the loop as it was", lambda: server.state()["paused"] == was)
     finally:
         page.context.close()
         if before is not None:
