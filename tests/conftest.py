@@ -14,9 +14,12 @@ Servers (tests/serving.py has the helpers: ready_server, wait_until, wait_ticks,
                      that kills, fills or corrupts a server starts its own with ``ready_server(data_copy, ...)``.
                      It runs while consecutive test files of a worker use it, and stops between a file that
                      uses it and one that does not (SharedServer).
-Workers: the suite runs on two pytest-xdist workers (pyproject's addopts, ``--dist loadfile``), so each
-file runs in one worker and its module fixtures are made once; a session fixture is made once per worker
-that needs it. ``-n 0`` runs everything in one process.
+Workers: the suite runs on two pytest-xdist workers (pyproject's addopts, ``--dist loadgroup``) with one
+group per file (pytest_collection_modifyitems below), so each file runs in one worker and its module
+fixtures are made once, except that every file that drives Chromium is in one group, "browser": two
+Chromiums rendering WebGL in software at once, each beside a server of its own, are where a loaded machine
+failed the suite. A session fixture is made once per worker that needs it. ``-n 0`` runs everything in
+one process.
 Timing: a test waits in the loop's own time (its tick counter: wait_ticks, or /api/state ``tick``) with
 HANG_S as a wall-clock ceiling that only catches a hang; figures that must be fast are benchmarks
 (``@pytest.mark.benchmark``, deselected by default), never assertions.
@@ -31,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import serving
 from serving import Served, ready_server
 
 from app.cmp import CMP
@@ -165,3 +169,15 @@ def pytest_runtest_teardown(item: pytest.Item, nextitem: pytest.Item | None) -> 
     module, next_module = getattr(item, "module", None), getattr(nextitem, "module", None)
     if next_module is not module and "shared_server" not in getattr(nextitem, "fixturenames", ()):
         manager.stop()
+
+
+#: The xdist group of every test file that drives Chromium (one that imports serving.chromium).
+BROWSER_GROUP = "browser"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """One xdist group per test file, and one for all the files that drive Chromium (see Workers above)."""
+    for item in items:
+        module = getattr(item, "module", None)
+        browser = module is not None and getattr(module, "chromium", None) is serving.chromium
+        item.add_marker(pytest.mark.xdist_group(BROWSER_GROUP if browser else item.nodeid.split("::")[0]))

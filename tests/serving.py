@@ -136,9 +136,11 @@ CHROMIUM_ARGS = [
 
 
 def serve_command(port: int, viser_port: int, data: Path, extra: Sequence[str] = ()) -> list[str]:
-    """The command line of a demo server on the given ports and data folder (and further flags)."""
+    """The command line of a demo server on the given ports and data folder (and further flags), its
+    scene lit without shadows (--no-shadows): the tests' Chromium renders WebGL in software, where the
+    shadows cost a frame three times the CPU, which the server under test and the other worker need."""
     ports = ["--port", str(port), "--viser-port", str(viser_port)]
-    return [sys.executable, "-m", "app", "serve", *ports, "--data", str(data), *extra]
+    return [sys.executable, "-m", "app", "serve", *ports, "--data", str(data), "--no-shadows", *extra]
 
 
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
@@ -241,11 +243,15 @@ def ready_server(
         stop_server(proc)
 
 
-#: The frame rate every test page is held to [Hz]. Software WebGL renders a frame of the scene in
-#: about half a second of CPU, and the scene asks for frames while anything moves, so an uncapped
-#: page keeps a core busy that the server under test needs. Ten frames a second is more than the
-#: tests look at, and nothing waits on a frame except Playwright's "stable" checks, which get slower.
-TEST_FRAME_HZ = 10.0
+#: The frame rate every test page is held to [Hz], and the device pixel ratio it renders at. Software
+#: WebGL renders a frame of the scene (without shadows: serve_command) in about 220 ms of CPU at a
+#: ratio of 1 and about 110 ms at 0.5, and the scene asks for frames while anything moves, so an
+#: uncapped page keeps a core busy that the server under test needs: at 5 Hz and 0.5 a scene page
+#: takes about a third of a core. Layout, clicks and coordinates are in CSS pixels, which the ratio
+#: leaves alone; screenshots come out at half the viewport's size. Nothing waits on a frame except
+#: Playwright's "stable" checks (two frames) and wait_frames.
+TEST_FRAME_HZ = 5.0
+TEST_DEVICE_SCALE = 0.5
 FRAME_CAP_SCRIPT = """(() => {
   const request = window.requestAnimationFrame.bind(window);
   const period = 1000 / %s;
@@ -294,7 +300,8 @@ def save_screenshot(target: Any, path: Path, **kwargs: Any) -> bool:
 @contextmanager
 def chromium(frame_hz: float | None = TEST_FRAME_HZ) -> Iterator[Browser]:
     """A headless Chromium for Playwright (the tests that use it skip when it is missing), its pages
-    held to frame_hz frames a second (None: as many as it can render, for a measurement)."""
+    held to frame_hz frames a second (None: as many as it can render, for a measurement) and rendered at
+    TEST_DEVICE_SCALE pixels per CSS pixel (a context or page given its own device_scale_factor keeps it)."""
     from playwright.sync_api import expect, sync_playwright
 
     cap = None if frame_hz is None else FRAME_CAP_SCRIPT % frame_hz
@@ -305,6 +312,7 @@ def chromium(frame_hz: float | None = TEST_FRAME_HZ) -> Iterator[Browser]:
 
         def hang_only_context(**kwargs: Any) -> Any:
             """A context whose actions and waits time out only on a hang (UI_HANG_MS), not on a slow machine."""
+            kwargs.setdefault("device_scale_factor", TEST_DEVICE_SCALE)
             context = new_context(**kwargs)
             context.set_default_timeout(UI_HANG_MS)
             if cap is not None:
@@ -312,6 +320,7 @@ def chromium(frame_hz: float | None = TEST_FRAME_HZ) -> Iterator[Browser]:
             return context
 
         def hang_only_page(**kwargs: Any) -> Any:
+            kwargs.setdefault("device_scale_factor", TEST_DEVICE_SCALE)
             page = new_page(**kwargs)
             page.set_default_timeout(UI_HANG_MS)
             if cap is not None:
