@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import time
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -162,7 +163,9 @@ class Server:
 
     def act(self, what: str, action: Any, done: Any, attempts: int = 4) -> Any:
         """Do what a user does (a key, a click) until the server shows its effect. A loaded machine can
-        stall the loop so that a server without a command queue refuses it (503); the user tries again."""
+        stall the loop beyond health's limit, and the API then refuses the page's command (503); the user
+        tries again. Each repeat is reported as a warning (in pytest's summary): a repeat on an idle machine
+        hid a page that sent the wrong command (Space twice asked to pause twice)."""
         for attempt in range(attempts):
             action()
             try:
@@ -170,6 +173,7 @@ class Server:
             except AssertionError:
                 if attempt == attempts - 1:
                     raise
+                warnings.warn(f"{what}: no effect within 20 s; doing it again (attempt {attempt + 2})", stacklevel=2)
                 self.wait("the loop ready", lambda: self.client.get("/api/health").json()["ready"], 60.0)
         return None
 
