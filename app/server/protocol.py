@@ -380,6 +380,26 @@ class StopLoop:
     reason: str = "stopped"
 
 
+class RigsRows(NamedTuple):
+    """The rows of compare mode's history (app.server.publishing.RigsHistory): the rigs' names and variants,
+    t_s (n,) [s] and every rig's RIG_HISTORY_FIELDS (n, rigs, fields)."""
+
+    names: tuple[str, ...]
+    variants: tuple[str, ...]
+    t_s: np.ndarray
+    values: np.ndarray
+
+
+class HistoryRows(NamedTuple):
+    """What the loop process publishes of the plots' history: the rows themselves (app.server.publishing's
+    History.rows, HISTORY_ROW, and in compare mode RigsHistory.rows), which pickle as a few arrays; the lists
+    /api/history serves are made of them where they are read (app.server.publishing.history_series_of).
+    Measured: the lists cost the loop process and the server about 3.5 % of a core between them."""
+
+    main: np.ndarray
+    rigs: RigsRows | None
+
+
 class Published(NamedTuple):
     """What the loop process publishes at the scene rate."""
 
@@ -387,7 +407,7 @@ class Published(NamedTuple):
     loop: dict[str, float]
     events: list[Event]
     results: list[CommandResult]
-    history: dict[str, list[Any]] | None
+    history: HistoryRows | None  # the plots' rows (app.server.publishing), every few publications
     switched: int = 0  # the switches of compare mode the process has made (app.server.remote.SwitchRigs)
 
 

@@ -22,7 +22,7 @@ from app.control import PAPER_TERMS, TAU_TERM_NAMES, VFT_TRANSLATIONS, ControlTe
 from app.kinematics import ArmKinematics, hand_distance_error_m, tcp_targets
 from app.robot import ARMS
 from app.server.columns import GAIN_NAMES
-from app.server.protocol import RIG_HISTORY_FIELDS, HandleState, PushPeaks, RigState, Snapshot
+from app.server.protocol import RIG_HISTORY_FIELDS, HandleState, HistoryRows, PushPeaks, RigsRows, RigState, Snapshot
 
 if TYPE_CHECKING:
     from app.control import Controller, Reference
@@ -111,14 +111,14 @@ class History:
             k = self._written % n
             return np.concatenate([self._rows[k:], self._rows[:k]])
 
-    def series(self) -> dict[str, list[Any]]:
-        """The kept rows by field, as lists (what /api/history serves)."""
-        rows = self.rows()
-        return {name: rows[name].tolist() for name in HISTORY_FIELDS}
-
     def clear(self) -> None:
         with self._lock:
             self._written = 0
+
+
+def history_series(rows: np.ndarray) -> dict[str, list[Any]]:
+    """History rows (HISTORY_ROW) by field, as lists (what /api/history serves)."""
+    return {name: rows[name].tolist() for name in HISTORY_FIELDS}
 
 
 def _vec3(v: np.ndarray) -> tuple[float, float, float]:
@@ -322,6 +322,24 @@ def rig_state(
     )
 
 
+def rigs_series(rows: RigsRows) -> list[dict[str, Any]]:
+    """Compare mode's history per rig: ``{name, variant, t_s: [...], e_abs_m: [...], ...}``."""
+    t = rows.t_s.tolist()
+    return [
+        {"name": name, "variant": variant, "t_s": t}
+        | {f: rows.values[:, i, j].tolist() for j, f in enumerate(RIG_HISTORY_FIELDS)}
+        for i, (name, variant) in enumerate(zip(rows.names, rows.variants, strict=True))
+    ]
+
+
+def history_series_of(rows: HistoryRows) -> dict[str, list[Any]]:
+    """The plots' history by field, as lists; in compare mode also ``rigs`` (rigs_series)."""
+    series: dict[str, list[Any]] = dict(history_series(rows.main))
+    if rows.rigs is not None:
+        series["rigs"] = rigs_series(rows.rigs)
+    return series
+
+
 class RigsHistory:
     """The last HISTORY_SECONDS of every rig's errors (RIG_HISTORY_FIELDS), one preallocated ring of
     rows (t_s and a value per rig and field) at the history's rate (thread-safe)."""
@@ -342,17 +360,12 @@ class RigsHistory:
             self._rows[k] = errors
             self._written += 1
 
-    def series(self) -> list[dict[str, Any]]:
-        """The kept rows, oldest first, per rig: ``{name, variant, t_s: [...], e_abs_m: [...], ...}``."""
+    def rows(self) -> RigsRows:
+        """The kept rows, oldest first (copies)."""
         with self._lock:
             n = len(self._t)
             order = np.arange(max(0, self._written - n), self._written) % n
-            t, rows = self._t[order].tolist(), self._rows[order]
-        return [
-            {"name": name, "variant": variant, "t_s": t}
-            | {f: rows[:, i, j].tolist() for j, f in enumerate(RIG_HISTORY_FIELDS)}
-            for i, (name, variant) in enumerate(zip(self.names, self.variants, strict=True))
-        ]
+            return RigsRows(self.names, self.variants, self._t[order], self._rows[order])
 
     def clear(self) -> None:
         with self._lock:

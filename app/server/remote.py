@@ -68,6 +68,7 @@ from app.server.protocol import (
     TickBeat,
     loop_health,
 )
+from app.server.publishing import HistoryRows, history_series_of
 from app.server.runlog import RunLimits, RunStore
 from app.server.session import EventLog, LiveSession, ResultLog, metrics_of
 
@@ -230,7 +231,7 @@ def _serve_loop(spec: LoopSpec, commands: Any, out: Any, beat: Any, gate: Any = 
                     session.forward(seq, cmd)
             events = session.events_after(sent_event)
             results = session.results.after(sent_result)
-            history = session.history() if n % HISTORY_EVERY == 0 else None
+            history = session.history_rows() if n % HISTORY_EVERY == 0 else None
             message = Published(
                 session.snapshot(),
                 session.stats.summary(),
@@ -360,7 +361,9 @@ class SessionProcess:
         self.compare = tuple(compare)
         self._ctx = mp.get_context("spawn")  # no fork of a threaded server
         self._snapshot: Snapshot | None = None
-        self._history: dict[str, list[Any]] = {}
+        # the last published history rows, and the lists made of them at the first read after they came
+        self._history: tuple[HistoryRows | None, dict[str, list[Any]] | None] = (None, {})
+        self._history_lock = threading.Lock()
         self.events = EventLog()
         self.results = ResultLog()
         self.stats = _Stats()
@@ -663,7 +666,8 @@ class SessionProcess:
         for r in message.results:
             self.results.add(r)
         if message.history is not None:
-            self._history = message.history
+            with self._history_lock:
+                self._history = (message.history, None)
         self._ready.set()
 
     def _after_death(self, proc: Any, cause: str) -> None:
@@ -726,7 +730,14 @@ class SessionProcess:
         return self.events.recent(n)
 
     def history(self) -> dict[str, list[Any]]:
-        return self._history
+        """The plots' history by field (history_series_of the last rows published, made once per rows)."""
+        rows, series = self._history
+        if series is None and rows is not None:
+            series = history_series_of(rows)
+            with self._history_lock:
+                if self._history[0] is rows:
+                    self._history = (rows, series)
+        return series if series is not None else {}
 
     def metrics(self) -> dict[str, Any]:
         return metrics_of(self.snapshot(), self.stats.summary())

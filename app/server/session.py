@@ -74,7 +74,9 @@ from app.server.publishing import (
     HISTORY_EVERY_TICKS,
     SNAPSHOT_EVERY_TICKS,
     History,
+    HistoryRows,
     applied_forces,
+    history_series_of,
     log_row,
     make_snapshot,
 )
@@ -265,10 +267,11 @@ class LiveSession:
 
     def history(self) -> dict[str, list[Any]]:
         """The plots' rows by field; in compare mode also ``rigs`` (app.server.compare.RigSet.history)."""
-        series = self._history.series()
-        if self.compare is not None:
-            series["rigs"] = self.compare.history.series()
-        return series
+        return history_series_of(self.history_rows())
+
+    def history_rows(self) -> HistoryRows:
+        """The plots' rows themselves (copies), as the loop process publishes them."""
+        return HistoryRows(self._history.rows(), self.compare.history.rows() if self.compare is not None else None)
 
     def start(self) -> None:
         """Start the loop thread. The interpreter's GIL switch interval is lowered to 0.5 ms (from 5 ms)
