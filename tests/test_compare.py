@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import io
 import json
+import pickle
 import sys
 import threading
 import time
@@ -26,6 +27,7 @@ from app.server.compare import COLUMN_PREFIX_SEP, DRAG_CLIENT, parse_compare
 from app.server.figure import run_figure
 from app.server.mcap_export import mcap_bytes, mcap_channels, rig_topic
 from app.server.protocol import (
+    RIG_HISTORY_FIELDS,
     Pause,
     PlayTrajectory,
     ReleaseHandle,
@@ -37,7 +39,14 @@ from app.server.protocol import (
     StopRecording,
     TickBeat,
 )
-from app.server.publishing import SNAPSHOT_EVERY_TICKS
+from app.server.publishing import (
+    HISTORY_EVERY_TICKS,
+    HISTORY_SECONDS,
+    SNAPSHOT_EVERY_TICKS,
+    RigsHistory,
+    history_series_of,
+    rigs_series,
+)
 from app.server.remote import SwitchRigs, switch_rigs
 from app.server.runfile import RunTable
 from app.server.runlog import RunStore
@@ -316,3 +325,30 @@ def mcap_messages(data: bytes) -> dict[str, list[Any]]:
         body = json.loads(message.data) if channel.message_encoding == "json" else message.data
         out.setdefault(channel.topic, []).append(body)
     return out
+
+
+def test_the_published_history_rows_make_the_lists_the_session_serves(session: LiveSession) -> None:
+    """The loop process sends the history's rows (arrays) and the server makes the lists of them: the same
+    lists as the session's own history(), the rigs' included."""
+    for _ in range(3 * HISTORY_EVERY_TICKS + 1):
+        session.tick()
+    rows = pickle.loads(pickle.dumps(session.history_rows()))  # as the loop process sends them
+    assert isinstance(rows.main, np.ndarray) and rows.rigs is not None and rows.rigs.values.shape[1] == len(VARIANTS)
+    served = history_series_of(rows)
+    assert served == session.history()
+    assert len(served["t_s"]) > 3 and [r["name"] for r in served["rigs"]] == list(VARIANTS)
+
+
+def test_the_rigs_history_keeps_its_newest_rows_oldest_first() -> None:
+    h = RigsHistory(("a", "b"), ("rec", "entire"))
+    capacity = round(HISTORY_SECONDS * 1000 / HISTORY_EVERY_TICKS)  # HISTORY_SECONDS at the history's rate
+    extra = 7
+    for i in range(capacity + extra):
+        h.append(float(i), [(i, 2.0 * i, 3.0 * i), (-i, -2.0 * i, -3.0 * i)])
+    series = rigs_series(h.rows())
+    kept = list(range(extra, capacity + extra))
+    assert [s["name"] for s in series] == ["a", "b"] and [s["variant"] for s in series] == ["rec", "entire"]
+    for s, sign in zip(series, (1.0, -1.0), strict=True):
+        assert s["t_s"] == [float(i) for i in kept]
+        for j, field in enumerate(RIG_HISTORY_FIELDS):
+            assert s[field] == [sign * (j + 1) * i for i in kept]
