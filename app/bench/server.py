@@ -202,8 +202,25 @@ class SceneClient:
             await self.send({"type": "TransformControlsUpdateMessage", **message})
 
     async def close(self) -> None:
-        if self.ws is not None:
+        """The closing handshake, reading (and dropping) what the server still sends meanwhile: a client
+        that has stopped reading has a full incoming queue, behind which the server's close frame waits, and
+        websockets then gives up only after its close_timeout (10 s; python-websockets issue 1555)."""
+        if self.ws is None:
+            return
+        import websockets
+
+        async def drain() -> None:
+            with contextlib.suppress(websockets.ConnectionClosed):
+                async for _ in self.ws:
+                    pass
+
+        reader = asyncio.create_task(drain())
+        try:
             await self.ws.close()
+        finally:
+            reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await reader
 
     def _note(self, messages: list[dict[str, Any]]) -> None:
         for m in messages:
