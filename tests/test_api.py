@@ -667,13 +667,17 @@ def test_six_concurrent_recording_clients_get_one_recording_and_their_own_answer
         for t in threads:
             t.join(timeout=20.0)
         codes = sorted(r.status_code for r in answers)
-        if codes == [409, 409, 409, 409, 409, 503]:
-            # a loaded machine: the loop did not acknowledge the one start in time, so it rolled it back
-            (late,) = [r.json()["detail"] for r in answers if r.status_code == 503]
-            assert "acknowledge" in late, late
+        # a loaded machine: the loop may not acknowledge a start in time, which is then rolled back (503), and
+        # its place is free again for a start that comes after it; one recording at a time either way
+        late = [r.json()["detail"] for r in answers if r.status_code == 503]
+        assert all("acknowledge" in detail for detail in late), late
+        assert codes.count(200) <= 1 and codes.count(200) + codes.count(409) + len(late) == 6, [
+            r.text[:200] for r in answers
+        ]
+        if 200 not in codes:
+            assert late, [r.text[:200] for r in answers]
             wait_until(lambda: server.client.get("/api/metrics").json()["recording"] is None, "no roll-back")
             continue
-        assert codes == [200, 409, 409, 409, 409, 409], [r.text[:200] for r in answers]
         (winner,) = [r.json() for r in answers if r.status_code == 200]
         assert winner["meta"]["run_id"] == winner["run_id"] == server.client.get("/api/metrics").json()["recording"]
         for r in answers:
