@@ -334,7 +334,7 @@ def rigs_series(rows: RigsRows) -> list[dict[str, Any]]:
 
 def history_series_of(rows: HistoryRows) -> dict[str, list[Any]]:
     """The plots' history by field, as lists; in compare mode also ``rigs`` (rigs_series)."""
-    series: dict[str, list[Any]] = dict(history_series(rows.main))
+    series = history_series(rows.main)
     if rows.rigs is not None:
         series["rigs"] = rigs_series(rows.rigs)
     return series
